@@ -1,0 +1,49 @@
+# The two commands of the quick start: `make demo` and `make test`. Both build .venv themselves.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.sodp-installed
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+export TOKENIZERS_PARALLELISM ?= false
+
+.PHONY: demo test lint venv clean-venv
+
+venv: $(STAMP)
+
+# Find a Python >= 3.12, < 3.14: python3.12 / python3.13 on PATH (pyenv shims that refuse to run are
+# skipped), then pyenv-installed versions. Builds .venv and installs the project editable with dev extras.
+$(STAMP): pyproject.toml
+	@set -e; \
+	ok() { "$$1" -c 'import sys; sys.exit(0 if (3, 12) <= sys.version_info[:2] < (3, 14) else 1)' >/dev/null 2>&1; }; \
+	py=""; \
+	if [ -x "$(PY)" ] && ok "$(PY)"; then py="$(PY)"; fi; \
+	for c in python3.12 python3.13; do \
+	  if [ -z "$$py" ] && command -v $$c >/dev/null 2>&1 && ok "$$(command -v $$c)"; then py="$$(command -v $$c)"; fi; \
+	done; \
+	if [ -z "$$py" ]; then \
+	  root="$$(pyenv root 2>/dev/null || echo "$$HOME/.pyenv")"; \
+	  for c in $$(ls -d "$$root"/versions/3.12* "$$root"/versions/3.13* 2>/dev/null); do \
+	    if [ -z "$$py" ] && [ -x "$$c/bin/python3" ] && ok "$$c/bin/python3"; then py="$$c/bin/python3"; fi; \
+	  done; \
+	fi; \
+	if [ -z "$$py" ]; then \
+	  echo "error: no Python >= 3.12, < 3.14 found (tried python3.12, python3.13 and pyenv versions)." >&2; \
+	  echo "       install one (e.g. 'pyenv install 3.12') and run make again." >&2; exit 1; \
+	fi; \
+	if [ "$$py" != "$(PY)" ]; then echo "building $(VENV) with $$py"; "$$py" -m venv "$(VENV)"; fi; \
+	"$(PY)" -m pip install -q --upgrade pip; \
+	"$(PY)" -m pip install -q -e '.[dev]'; \
+	touch "$(STAMP)"
+
+demo: $(STAMP)
+	$(PY) -m lerobot_sodp.scripts.demo
+
+test: $(STAMP)
+	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,12 @@
+"""lerobot-sodp: SODP (sub-optimal diffusion planner) as a LeRobot policy plugin.
+
+Importing this package registers, with cheap imports only, the `sodp` policy config, its processor steps
+and our env configs (`metaworld_state`, `adroit`). Heavy modules (torch nets, MuJoCo envs) load lazily.
+"""
+
+from lerobot_sodp.configuration_sodp import SODPConfig
+from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+
+__version__ = "0.1.0"
+
+__all__ = ["MetaworldStateEnvConfig", "SODPConfig", "__version__"]

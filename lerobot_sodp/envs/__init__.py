@@ -1,0 +1,1 @@
+"""Env configs (cheap, registered on import) and env implementations (MuJoCo, imported lazily)."""

@@ -1,0 +1,127 @@
+"""`--env.type=metaworld_state`: state-based Meta-World (39-d observation, 4-d action) for LeRobot.
+
+LeRobot's built-in `metaworld` env is pixel-only; SODP's Meta-World results are state-based, so we ship our own.
+This module stays cheap to import: Meta-World and MuJoCo load only when an env is made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_sodp.constants import (
+    ACTION,
+    METAWORLD_ACTION_DIM,
+    METAWORLD_FPS,
+    METAWORLD_MAX_EPISODE_STEPS,
+    METAWORLD_OBS_DIM,
+    OBS_STATE,
+)
+
+MT10_TASKS: tuple[str, ...] = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+
+def mt50_tasks() -> tuple[str, ...]:
+    """All 50 Meta-World v3 task names, in Meta-World's own order."""
+    from metaworld.env_dict import MT50_V3
+
+    return tuple(MT50_V3.keys())
+
+
+def resolve_metaworld_tasks(task: str) -> list[str]:
+    """Expand `mt10` / `mt50` / a comma list into Meta-World v3 names; `-v2` names map to `-v3`.
+
+    The MTDiff/HarmoDT data names tasks `-v2`; Meta-World 3.x renamed them `-v3` with the same layout.
+    """
+    spec = task.strip().lower()
+    if spec == "mt10":
+        return list(MT10_TASKS)
+    if spec == "mt50":
+        return list(mt50_tasks())
+    names = [t.strip() for t in task.split(",") if t.strip()]
+    if not names:
+        raise ValueError("--env.task is empty: give a Meta-World task name (e.g. reach-v3), 'mt10' or 'mt50'.")
+    known = set(mt50_tasks())
+    out = []
+    for name in names:
+        v3 = name[: -len("-v2")] + "-v3" if name.endswith("-v2") else name
+        if v3 not in known:
+            raise ValueError(f"Unknown Meta-World task '{name}'. Expected one of 'mt10', 'mt50' or: {sorted(known)}")
+        out.append(v3)
+    return out
+
+
+@EnvConfig.register_subclass("metaworld_state")
+@dataclass
+class MetaworldStateEnvConfig(EnvConfig):
+    # A Meta-World v3 task name (any of MT50), a comma-separated list, or `mt10` / `mt50`. Each task is its
+    # own evaluation group in lerobot-eval's report.
+    task: str = "reach-v3"
+    fps: int = METAWORLD_FPS
+    # Meta-World's own limit is 500 steps; shorter episodes are allowed, longer are not.
+    episode_length: int = METAWORLD_MAX_EPISODE_STEPS
+    # End the episode at the first success (lerobot-eval counts an episode as a success if any step is).
+    terminate_on_success: bool = True
+    # Camera and size of `render()` frames (used for lerobot-eval's videos only; the policy sees state).
+    camera_name: str = "corner2"
+    render_size: int = 224
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(METAWORLD_ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(METAWORLD_OBS_DIM,)),
+        }
+    )
+    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.episode_length <= METAWORLD_MAX_EPISODE_STEPS:
+            raise ValueError(
+                f"--env.episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}] (Meta-World's limit); "
+                f"got {self.episode_length}."
+            )
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "episode_length": self.episode_length,
+            "terminate_on_success": self.terminate_on_success,
+            "camera_name": self.camera_name,
+            "render_size": self.render_size,
+        }
+
+    def task_names(self) -> list[str]:
+        return resolve_metaworld_tasks(self.task)
+
+    def make_single_env(self, task: str | None = None) -> gym.Env:
+        """One un-vectorised env for `task` (default: the only task of this config)."""
+        from lerobot_sodp.envs.metaworld_state import MetaworldStateEnv
+
+        names = self.task_names()
+        if task is None:
+            if len(names) != 1:
+                raise ValueError(f"make_single_env needs a task: this config names {len(names)} tasks.")
+            task = names[0]
+        return MetaworldStateEnv(task=task, **self.gym_kwargs)
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{task_name: {0: VectorEnv}}, one group per task, as lerobot-eval expects for multi-task suites."""
+        from lerobot_sodp.envs.vector import make_vector_env
+
+        return {
+            name: {0: make_vector_env(lambda name=name: self.make_single_env(name), n_envs, use_async_envs)}
+            for name in self.task_names()
+        }

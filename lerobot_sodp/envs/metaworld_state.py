@@ -1,0 +1,116 @@
+"""State-based Meta-World v3 env in LeRobot's observation convention.
+
+Observation: {"agent_pos": (39,) float32}, which lerobot-eval maps to `observation.state`. Each reset draws one of
+the task's 50 Meta-World goal/object configurations (MT1 train tasks) from a generator seeded by `reset(seed=)`,
+so a seed fixes the episode.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lerobot_sodp.constants import (
+    METAWORLD_ACTION_DIM,
+    METAWORLD_FPS,
+    METAWORLD_MAX_EPISODE_STEPS,
+    METAWORLD_OBS_DIM,
+)
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class MetaworldStateEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": METAWORLD_FPS}
+
+    def __init__(
+        self,
+        task: str,
+        episode_length: int = METAWORLD_MAX_EPISODE_STEPS,
+        terminate_on_success: bool = True,
+        camera_name: str = "corner2",
+        render_size: int = 224,
+        render_mode: str = "rgb_array",
+    ):
+        super().__init__()
+        if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
+            raise ValueError(f"episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}], got {episode_length}")
+        self.task = task
+        self.task_description = task
+        self.render_mode = render_mode
+        self.camera_name = camera_name
+        self.render_size = render_size
+        self.terminate_on_success = terminate_on_success
+        self._max_episode_steps = episode_length
+        self.observation_space = spaces.Dict(
+            {"agent_pos": spaces.Box(-np.inf, np.inf, shape=(METAWORLD_OBS_DIM,), dtype=np.float32)}
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(METAWORLD_ACTION_DIM,), dtype=np.float32)
+        self._env = None  # built on first reset, inside the (possibly forked) worker process
+        self._tasks: list = []
+        self._task_rng = np.random.default_rng()
+        self._last_obs = np.zeros(METAWORLD_OBS_DIM, dtype=np.float32)
+        self._steps = 0
+
+    def _ensure_env(self) -> None:
+        if self._env is not None:
+            return
+        import metaworld
+
+        benchmark = metaworld.MT1(self.task, seed=0)
+        self._tasks = list(benchmark.train_tasks)
+        self._env = benchmark.train_classes[self.task](
+            render_mode="rgb_array", camera_name=self.camera_name, width=self.render_size, height=self.render_size
+        )
+
+    @property
+    def sim(self):
+        """The underlying Meta-World env (for scripted policies and tests)."""
+        self._ensure_env()
+        return self._env
+
+    def state_vector(self) -> np.ndarray:
+        """The flat 39-d task observation, as an SB3 SAC agent sees it."""
+        return self._last_obs.copy()
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._ensure_env()
+        if seed is not None:
+            self._task_rng = np.random.default_rng(seed)
+        task_index = int(self._task_rng.integers(len(self._tasks)))
+        self._env.set_task(self._tasks[task_index])
+        raw_obs, _ = self._env.reset(seed=seed)
+        self._steps = 0
+        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
+        return {"agent_pos": self._last_obs.copy()}, {"is_success": False, "task": self.task, "task_index": task_index}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
+        self._ensure_env()
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (METAWORLD_ACTION_DIM,):
+            raise ValueError(f"Meta-World action must have shape ({METAWORLD_ACTION_DIM},), got {action.shape}")
+        raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._steps += 1
+        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
+        success = bool(info.get("success", 0.0))
+        terminated = success and self.terminate_on_success
+        truncated = self._steps >= self._max_episode_steps
+        out_info = {"is_success": success, "task": self.task}
+        return {"agent_pos": self._last_obs.copy()}, float(reward), terminated, truncated, out_info
+
+    def render(self) -> np.ndarray:
+        self._ensure_env()
+        frame = self._env.render()
+        if self.camera_name == "corner2":  # Meta-World's corner2 camera renders upside down
+            frame = np.flip(frame, (0, 1))
+        return np.ascontiguousarray(frame)
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
