@@ -1,8 +1,8 @@
 """SODPConfig: `--policy.type=sodp`.
 
 A conditional diffusion planner over action chunks (SODP, arXiv 2409.19949, §2 of our SODP.md): no task id, no
-language and no return conditioning. Inputs are state vectors (`observation.state`, `observation.environment_state`)
-and/or a DP3-style point cloud (`observation.pointcloud`, (N, 3) or (N, 6)).
+language and no return conditioning. Inputs are state vectors (`observation.state`,
+`observation.environment_state`) and/or a DP3-style point cloud (`observation.pointcloud`, (N, 3) or (N, 6)).
 """
 
 from __future__ import annotations
@@ -46,15 +46,17 @@ class SODPConfig(PreTrainedConfig):
     # Use xyz only even when the dataset stores (N, 6) xyz+rgb points.
     pointcloud_use_rgb: bool = False
 
-    # Denoiser: "unet" (FiLM-conditioned 1-D temporal UNet) or "mlp" (residual MLP over the flattened chunk).
-    denoiser: str = "unet"
+    # Denoiser: "mlp" (residual MLP over the flattened chunk, DPPO's choice for state inputs; the CPU default:
+    # ~1.5M parameters, < 2 ms per executed action on one core) or "unet" (FiLM-conditioned 1-D temporal UNet;
+    # DP3's "simple" sizes below, ~12M parameters, for GPUs: see policies/sodp_metaworld_unet.json).
+    denoiser: str = "mlp"
+    mlp_hidden_dim: int = 384
+    mlp_n_layers: int = 4
     down_dims: tuple[int, ...] = (128, 256, 384)
     kernel_size: int = 5
     n_groups: int = 8
     diffusion_step_embed_dim: int = 128
     use_film_scale_modulation: bool = True
-    mlp_hidden_dim: int = 512
-    mlp_n_layers: int = 4
 
     # Noise schedule (epsilon prediction, DDPM training).
     num_train_timesteps: int = 100
@@ -91,7 +93,9 @@ class SODPConfig(PreTrainedConfig):
         if self.denoiser not in DENOISERS:
             raise ValueError(f"--policy.denoiser must be one of {DENOISERS}, got '{self.denoiser}'.")
         if self.beta_schedule not in BETA_SCHEDULES:
-            raise ValueError(f"--policy.beta_schedule must be one of {BETA_SCHEDULES}, got '{self.beta_schedule}'.")
+            raise ValueError(
+                f"--policy.beta_schedule must be one of {BETA_SCHEDULES}, got '{self.beta_schedule}'."
+            )
         if self.n_obs_steps < 1 or self.horizon < 1 or self.n_action_steps < 1:
             raise ValueError("n_obs_steps, horizon and n_action_steps must all be >= 1.")
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
@@ -103,7 +107,8 @@ class SODPConfig(PreTrainedConfig):
             factor = 2 ** (len(self.down_dims) - 1)
             if self.horizon % factor != 0:
                 raise ValueError(
-                    f"horizon ({self.horizon}) must be a multiple of 2**(len(down_dims)-1) = {factor} for the UNet; "
+                    f"horizon ({self.horizon}) must be a multiple of 2**(len(down_dims)-1) = {factor} "
+                    "for the UNet; "
                     "change --policy.down_dims or --policy.horizon, or use --policy.denoiser=mlp."
                 )
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
@@ -157,7 +162,9 @@ class SODPConfig(PreTrainedConfig):
             )
         for key in self.state_input_keys:
             if len(feats[key].shape) != 1:
-                raise ValueError(f"'{key}' must be a vector of shape (S,), got shape {tuple(feats[key].shape)}.")
+                raise ValueError(
+                    f"'{key}' must be a vector of shape (S,), got shape {tuple(feats[key].shape)}."
+                )
         pc = self.pointcloud_feature
         if pc is not None and (len(pc.shape) != 2 or pc.shape[1] not in (3, 6)):
             raise ValueError(f"'{OBS_POINTCLOUD}' must have shape (N, 3) or (N, 6), got {tuple(pc.shape)}.")

@@ -1,6 +1,7 @@
 """`--env.type=metaworld_state`: state-based Meta-World (39-d observation, 4-d action) for LeRobot.
 
-LeRobot's built-in `metaworld` env is pixel-only; SODP's Meta-World results are state-based, so we ship our own.
+LeRobot's built-in `metaworld` env is pixel-only; SODP's Meta-World results are state-based, so we ship
+our own.
 This module stays cheap to import: Meta-World and MuJoCo load only when an env is made.
 """
 
@@ -54,13 +55,17 @@ def resolve_metaworld_tasks(task: str) -> list[str]:
         return list(mt50_tasks())
     names = [t.strip() for t in task.split(",") if t.strip()]
     if not names:
-        raise ValueError("--env.task is empty: give a Meta-World task name (e.g. reach-v3), 'mt10' or 'mt50'.")
+        raise ValueError(
+            "--env.task is empty: give a Meta-World task name (e.g. reach-v3), 'mt10' or 'mt50'."
+        )
     known = set(mt50_tasks())
     out = []
     for name in names:
         v3 = name[: -len("-v2")] + "-v3" if name.endswith("-v2") else name
         if v3 not in known:
-            raise ValueError(f"Unknown Meta-World task '{name}'. Expected one of 'mt10', 'mt50' or: {sorted(known)}")
+            raise ValueError(
+                f"Unknown Meta-World task '{name}'. Expected one of 'mt10', 'mt50' or: {sorted(known)}"
+            )
         out.append(v3)
     return out
 
@@ -117,7 +122,9 @@ class MetaworldStateEnvConfig(EnvConfig):
             task = names[0]
         return MetaworldStateEnv(task=task, **self.gym_kwargs)
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task_name: {0: VectorEnv}}, one group per task, as lerobot-eval expects for multi-task suites."""
         from lerobot_sodp.envs.vector import make_vector_env
 

@@ -1,8 +1,8 @@
 """State-based Meta-World v3 env in LeRobot's observation convention.
 
-Observation: {"agent_pos": (39,) float32}, which lerobot-eval maps to `observation.state`. Each reset draws one of
-the task's 50 Meta-World goal/object configurations (MT1 train tasks) from a generator seeded by `reset(seed=)`,
-so a seed fixes the episode.
+Observation: {"agent_pos": (39,) float32}, which lerobot-eval maps to `observation.state`. Each reset draws
+one of the task's 50 Meta-World goal/object configurations (MT1 train tasks) from a generator seeded by
+`reset(seed=)`, so a seed fixes the episode.
 """
 
 from __future__ import annotations
@@ -38,7 +38,9 @@ class MetaworldStateEnv(gym.Env):
     ):
         super().__init__()
         if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
-            raise ValueError(f"episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}], got {episode_length}")
+            raise ValueError(
+                f"episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}], got {episode_length}"
+            )
         self.task = task
         self.task_description = task
         self.render_mode = render_mode
@@ -64,7 +66,10 @@ class MetaworldStateEnv(gym.Env):
         benchmark = metaworld.MT1(self.task, seed=0)
         self._tasks = list(benchmark.train_tasks)
         self._env = benchmark.train_classes[self.task](
-            render_mode="rgb_array", camera_name=self.camera_name, width=self.render_size, height=self.render_size
+            render_mode="rgb_array",
+            camera_name=self.camera_name,
+            width=self.render_size,
+            height=self.render_size,
         )
 
     @property
@@ -87,13 +92,19 @@ class MetaworldStateEnv(gym.Env):
         raw_obs, _ = self._env.reset(seed=seed)
         self._steps = 0
         self._last_obs = np.asarray(raw_obs, dtype=np.float32)
-        return {"agent_pos": self._last_obs.copy()}, {"is_success": False, "task": self.task, "task_index": task_index}
+        return {"agent_pos": self._last_obs.copy()}, {
+            "is_success": False,
+            "task": self.task,
+            "task_index": task_index,
+        }
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
         self._ensure_env()
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (METAWORLD_ACTION_DIM,):
-            raise ValueError(f"Meta-World action must have shape ({METAWORLD_ACTION_DIM},), got {action.shape}")
+            raise ValueError(
+                f"Meta-World action must have shape ({METAWORLD_ACTION_DIM},), got {action.shape}"
+            )
         raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
         self._steps += 1
         self._last_obs = np.asarray(raw_obs, dtype=np.float32)

@@ -1,0 +1,199 @@
+"""Noise schedule, pre-training loss and the stochastic DDIM reverse step with its Gaussian log-probability.
+
+Pre-training, inference and RL fine-tuning all call these functions, so the probability that the fine-tuner
+optimises is exactly the one the policy samples from (SODP.md §2-3). A denoiser is any callable
+`eps_fn(a_k: (B, H, A), t: int, cond: (B, C)) -> (B, H, A)`; `t` is a training timestep in [0, K).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+EpsFn = Callable[[Tensor, int, Tensor], Tensor]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class NoiseSchedule:
+    """abar_k of a DDPM schedule (computed by diffusers, the well-kept reference) and DDIM step spacing."""
+
+    def __init__(
+        self,
+        num_train_timesteps: int = 100,
+        beta_schedule: str = "squaredcos_cap_v2",
+        beta_start: float = 0.0001,
+        beta_end: float = 0.02,
+        clip_sample: bool = True,
+        clip_sample_range: float = 1.0,
+    ):
+        from diffusers import DDPMScheduler
+
+        ref = DDPMScheduler(
+            num_train_timesteps=num_train_timesteps,
+            beta_schedule=beta_schedule,
+            beta_start=beta_start,
+            beta_end=beta_end,
+        )
+        self.num_train_timesteps = num_train_timesteps
+        self.alphas_cumprod = ref.alphas_cumprod.to(torch.float32)
+        self.clip_sample = clip_sample
+        self.clip_sample_range = clip_sample_range
+
+    @classmethod
+    def from_config(cls, config) -> NoiseSchedule:
+        return cls(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
+        )
+
+    def abar(self, t: int) -> float:
+        """abar_t; t = -1 is the clean end of the chain (abar = 1)."""
+        return 1.0 if t < 0 else float(self.alphas_cumprod[t])
+
+    def timesteps(self, num_steps: int) -> list[int]:
+        """DDIM's evenly spaced training timesteps, noisiest first (e.g. K=100, 10 steps: 90, 80, ..., 0)."""
+        if not 1 <= num_steps <= self.num_train_timesteps:
+            raise ValueError(f"num_steps must be in [1, {self.num_train_timesteps}], got {num_steps}")
+        ratio = self.num_train_timesteps // num_steps
+        return [i * ratio for i in reversed(range(num_steps))]
+
+    def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
+        """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""
+        abar = self.alphas_cumprod.to(x0.device)[t].view(-1, *([1] * (x0.ndim - 1)))
+        return abar.sqrt() * x0 + (1.0 - abar).sqrt() * noise
+
+
+def diffusion_loss(
+    eps_fn_batched: Callable[[Tensor, Tensor, Tensor], Tensor],
+    x0: Tensor,
+    cond: Tensor,
+    schedule: NoiseSchedule,
+    noise: Tensor | None = None,
+    t: Tensor | None = None,
+) -> Tensor:
+    """Per-sample epsilon-prediction loss E||eps - eps_theta(a^k, s, k)||^2, k ~ U{0..K-1}: shape (B,).
+
+    The same function is L_pre (pre-training) and L_BC (the fine-tuner's regulariser on the target buffer).
+    `eps_fn_batched` takes a tensor of timesteps (B,), unlike the per-step `EpsFn` of the sampler.
+    """
+    if noise is None:
+        noise = torch.randn_like(x0)
+    if t is None:
+        t = torch.randint(0, schedule.num_train_timesteps, (x0.shape[0],), device=x0.device)
+    pred = eps_fn_batched(schedule.add_noise(x0, noise, t), t, cond)
+    return (pred - noise).pow(2).flatten(1).mean(dim=1)
+
+
+def ddim_step_distribution(
+    schedule: NoiseSchedule, eps: Tensor, x_t: Tensor, t: int, t_prev: int, eta: float, min_std: float
+) -> tuple[Tensor, float]:
+    """Mean and std of pi(a^{t_prev} | a^t, s): DDIM with stochasticity eta, std floored at min_std."""
+    abar_t, abar_prev = schedule.abar(t), schedule.abar(t_prev)
+    x0 = (x_t - math.sqrt(1.0 - abar_t) * eps) / math.sqrt(abar_t)
+    if schedule.clip_sample:
+        x0 = x0.clamp(-schedule.clip_sample_range, schedule.clip_sample_range)
+    variance = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)
+    sigma = eta * math.sqrt(max(variance, 0.0))
+    direction = math.sqrt(max(1.0 - abar_prev - sigma**2, 0.0)) * eps
+    mean = math.sqrt(abar_prev) * x0 + direction
+    return mean, max(sigma, min_std)
+
+
+def gaussian_log_prob(x: Tensor, mean: Tensor, std: float) -> Tensor:
+    """log N(x; mean, std^2 I) summed over all but the batch dimension: (B,)."""
+    z = (x - mean) / std
+    return (-0.5 * z.pow(2) - math.log(std) - 0.5 * _LOG_2PI).flatten(1).sum(dim=1)
+
+
+@dataclass
+class ChainSample:
+    """A sampled denoising chain. chain[:, 0] is a^K (pure noise), chain[:, -1] is the action chunk a^0."""
+
+    chain: Tensor  # (B, S + 1, H, A)
+    log_probs: Tensor | None  # (B, S): log pi(chain[:, i + 1] | chain[:, i], s); None when deterministic
+    timesteps: list[int]  # the S training timesteps of the steps, noisiest first
+
+    @property
+    def actions(self) -> Tensor:
+        return self.chain[:, -1]
+
+
+def sample(
+    eps_fn: EpsFn,
+    cond: Tensor,
+    schedule: NoiseSchedule,
+    shape: tuple[int, int],
+    num_steps: int,
+    eta: float = 0.0,
+    min_std: float = 0.0,
+    noise: Tensor | None = None,
+    generator: torch.Generator | None = None,
+    record_chain: bool = False,
+) -> ChainSample:
+    """Run the reverse chain from a^K ~ N(0, I). With eta = min_std = 0 it is deterministic DDIM.
+
+    `record_chain=True` keeps every intermediate a^k and the per-step log-probs, which the fine-tuner stores.
+    """
+    batch = cond.shape[0]
+    x = noise if noise is not None else torch.randn((batch, *shape), generator=generator, device=cond.device)
+    steps = schedule.timesteps(num_steps)
+    chain = [x] if record_chain else None
+    log_probs = []
+    stochastic = max(eta, min_std) > 0
+    for i, t in enumerate(steps):
+        t_prev = steps[i + 1] if i + 1 < len(steps) else -1
+        mean, std = ddim_step_distribution(schedule, eps_fn(x, t, cond), x, t, t_prev, eta, min_std)
+        if std > 0:
+            z = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            x = mean + std * z
+        else:
+            x = mean
+        if record_chain:
+            chain.append(x)
+            if stochastic:
+                log_probs.append(gaussian_log_prob(x, mean, std))
+    if not record_chain:
+        return ChainSample(chain=x.unsqueeze(1), log_probs=None, timesteps=steps)
+    return ChainSample(
+        chain=torch.stack(chain, dim=1),
+        log_probs=torch.stack(log_probs, dim=1) if stochastic else None,
+        timesteps=steps,
+    )
+
+
+def chain_log_probs(
+    eps_fn: EpsFn,
+    cond: Tensor,
+    chain: Tensor,
+    schedule: NoiseSchedule,
+    num_steps: int,
+    eta: float,
+    min_std: float,
+    step_indices: list[int] | None = None,
+) -> Tensor:
+    """Re-compute log pi_theta(a^{k-1} | a^k, s) of a stored chain (B, S+1, H, A) under the current weights.
+
+    `step_indices` restricts the computation to some steps (the fine-tuned last K'); returns (B, len(steps)).
+    """
+    if max(eta, min_std) <= 0:
+        raise ValueError("log-probs need a stochastic sampler: set eta > 0 or min_std > 0")
+    steps = schedule.timesteps(num_steps)
+    if chain.shape[1] != len(steps) + 1:
+        raise ValueError(f"chain has {chain.shape[1]} states, expected num_steps + 1 = {len(steps) + 1}")
+    indices = list(range(len(steps))) if step_indices is None else step_indices
+    out = []
+    for i in indices:
+        t, t_prev = steps[i], (steps[i + 1] if i + 1 < len(steps) else -1)
+        x_t = chain[:, i]
+        mean, std = ddim_step_distribution(schedule, eps_fn(x_t, t, cond), x_t, t, t_prev, eta, min_std)
+        out.append(gaussian_log_prob(chain[:, i + 1], mean, std))
+    return torch.stack(out, dim=1)

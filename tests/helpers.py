@@ -1,0 +1,62 @@
+"""Small real LeRobotDatasets for tests, written through LeRobot's own add_frame/save_episode path."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+
+def make_state_dataset(
+    root: Path,
+    n_episodes: int = 3,
+    length: int = 40,
+    obs_dim: int = 39,
+    act_dim: int = 4,
+    act_shape: tuple[int, ...] | None = None,
+    seed: int = 0,
+    repo_id: str = "local/test",
+    obs_key: str = "observation.state",
+    tasks: tuple[str, ...] = ("reach-v3",),
+) -> Path:
+    """Episodes whose action is a fixed linear function of the state, so a planner can learn it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rng = np.random.default_rng(seed)
+    features = {
+        obs_key: {"dtype": "float32", "shape": (obs_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": act_shape or (act_dim,), "names": None},
+    }
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=80, features=features, root=root, use_videos=False)
+    weights = rng.normal(size=(obs_dim, act_dim)).astype(np.float32) / np.sqrt(obs_dim)
+    for ep in range(n_episodes):
+        state = rng.normal(size=(length, obs_dim)).astype(np.float32)
+        actions = np.tanh(state @ weights).astype(np.float32)
+        if act_shape is not None:
+            actions = np.resize(actions, (length, *act_shape)).astype(np.float32)
+        for t in range(length):
+            ds.add_frame({obs_key: state[t], "action": actions[t], "task": tasks[ep % len(tasks)]})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def run_cli(args: list[str], timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run one of the venv's console scripts offline; fail with its output if it exits non-zero."""
+    full_env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "MUJOCO_GL": "egl",
+        "WANDB_MODE": "disabled",
+        **(env or {}),
+    }
+    exe = str(VENV_BIN / args[0])
+    return subprocess.run(
+        [exe, *args[1:]], capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO_ROOT
+    )

@@ -1,0 +1,104 @@
+"""`metaworld_state`: LeRobot's env contract on real Meta-World v3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lerobot_sodp.envs.metaworld_config import MT10_TASKS, MetaworldStateEnvConfig, resolve_metaworld_tasks
+
+
+@pytest.fixture
+def env():
+    e = MetaworldStateEnvConfig(task="reach-v3").make_single_env()
+    yield e
+    e.close()
+
+
+def test_observation_action_and_limits(env):
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"agent_pos"}
+    assert obs["agent_pos"].shape == (39,) and obs["agent_pos"].dtype == np.float32
+    assert info["is_success"] is False
+    assert env._max_episode_steps == 500
+    assert env.metadata["render_fps"] == 80
+    assert env.action_space.shape == (4,)
+    np.testing.assert_array_equal(env.state_vector(), obs["agent_pos"])
+    frame = env.render()
+    assert frame.shape == (224, 224, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+def test_seed_fixes_the_episode(env):
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(20, 4)).astype(np.float32)
+
+    def roll(seed):
+        obs, _ = env.reset(seed=seed)
+        traj = [obs["agent_pos"]]
+        for a in actions:
+            traj.append(env.step(a)[0]["agent_pos"])
+        return np.stack(traj)
+
+    a, b, c = roll(3), roll(3), roll(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a[0], c[0])  # another seed draws another goal/object configuration
+
+
+def test_success_comes_from_metaworld_and_terminates(env):
+    """Meta-World's scripted reach policy succeeds; success sets is_success and ends the episode."""
+    from metaworld.policies import SawyerReachV3Policy
+
+    expert = SawyerReachV3Policy()
+    obs, _ = env.reset(seed=1)
+    for _ in range(200):
+        obs, reward, terminated, truncated, info = env.step(expert.get_action(obs["agent_pos"]))
+        if terminated:
+            break
+    assert info["is_success"] is True and terminated and not truncated
+    assert reward > 0
+
+
+def test_truncates_at_episode_length():
+    e = MetaworldStateEnvConfig(
+        task="push-v3", episode_length=5, terminate_on_success=False
+    ).make_single_env()
+    e.reset(seed=0)
+    flags = [e.step(np.zeros(4, dtype=np.float32))[3] for _ in range(5)]
+    e.close()
+    assert flags == [False, False, False, False, True]
+
+
+def test_task_groups_and_names():
+    assert resolve_metaworld_tasks("mt10") == list(MT10_TASKS)
+    assert len(resolve_metaworld_tasks("mt50")) == 50
+    assert resolve_metaworld_tasks("reach-v2, push-v3") == ["reach-v3", "push-v3"]
+    with pytest.raises(ValueError, match="Unknown Meta-World task 'reach-v9'"):
+        resolve_metaworld_tasks("reach-v9")
+    with pytest.raises(ValueError, match="episode_length"):
+        MetaworldStateEnvConfig(episode_length=501)
+
+
+def test_create_envs_gives_one_group_per_task():
+    cfg = MetaworldStateEnvConfig(task="reach-v3,drawer-close-v3", episode_length=10)
+    envs = cfg.create_envs(n_envs=2)
+    try:
+        assert list(envs) == ["reach-v3", "drawer-close-v3"]
+        vec = envs["drawer-close-v3"][0]
+        obs, _ = vec.reset(seed=[0, 1])
+        assert obs["agent_pos"].shape == (2, 39)
+        assert list(vec.call("task")) == ["drawer-close-v3"] * 2
+    finally:
+        for group in envs.values():
+            group[0].close()
+
+
+def test_plugin_registers_env_and_policy_for_lerobot():
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    assert "sodp" in PreTrainedConfig.get_known_choices()
+    assert "metaworld_state" in EnvConfig.get_known_choices()
+    from lerobot.policies.factory import get_policy_class
+
+    assert get_policy_class("sodp").__name__ == "SODPPolicy"
