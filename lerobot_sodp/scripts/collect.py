@@ -1,0 +1,223 @@
+"""`lerobot-sodp-collect`: make data in our envs.
+
+    # real sub-optimal buffers: SAC per task, full replay buffer in the flat layout + the SB3 model
+    lerobot-sodp-collect --behavior=sac --sac.steps=30000 --env.type=metaworld_state --env.task=mt10 \
+        --output_dir=outputs/sac_buffers
+    lerobot-sodp-convert --format=flat --input=outputs/sac_buffers --select=first:0.5 --root=...
+
+    # LeRobotDatasets written directly (same features as the converter's)
+    lerobot-sodp-collect --behavior=scripted --noise=0.3 --random_action_prob=0.2 \
+        --env.task=reach-v3,drawer-close-v3 --n_episodes=20 --repo_id=local/scripted --root=...
+    lerobot-sodp-collect --behavior=random --env.task=mt10 --n_episodes=5 --root=...
+    lerobot-sodp-collect --behavior=policy --policy.path=outputs/train/.../pretrained_model --root=...
+"""
+
+import datetime
+import logging
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+
+import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
+from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+
+logger = logging.getLogger("lerobot_sodp.collect")
+
+BEHAVIORS = ("sac", "scripted", "random", "policy")
+
+
+@dataclass
+class SACConfig:
+    # Environment steps of SAC training per task (its whole replay buffer is saved).
+    steps: int = 30000
+    # Steps of uniform random actions before SAC starts learning.
+    learning_starts: int = 1000
+    # SGD minibatch size.
+    batch_size: int = 256
+    # Adam learning rate.
+    learning_rate: float = 3e-4
+    # Hidden sizes of the actor and critics.
+    net_arch: list[int] = field(default_factory=lambda: [256, 256])
+    # Discount factor.
+    gamma: float = 0.99
+    # Also save SB3's own replay-buffer pickle (<task>_replay_buffer.pkl, readable by --format=sb3).
+    save_sb3_buffer: bool = False
+
+
+@dataclass
+class CollectConfig:
+    # Env to collect in (--env.type=metaworld_state, the default, or adroit); --env.task: a task, a comma
+    # list, mt10 or mt50.
+    env: EnvConfig = field(default_factory=MetaworldStateEnvConfig)
+    # Who acts: sac (train SAC, save its replay buffer), scripted (Meta-World expert + noise), random,
+    # policy (a LeRobot checkpoint given by --policy.path).
+    behavior: str = "scripted"
+    # Episodes per task (scripted, random, policy).
+    n_episodes: int = 10
+    # Base seed: episode j of task i resets with seed + 1000*i + j; SAC uses seed + i.
+    seed: int = 0
+    # scripted: std of the Gaussian noise added to the expert's action.
+    noise: float = 0.1
+    # scripted: probability of replacing the expert's action by a uniform random one.
+    random_action_prob: float = 0.0
+    sac: SACConfig = field(default_factory=SACConfig)
+    # policy: the checkpoint, given as --policy.path=DIR (a pretrained_model folder or Hub id).
+    policy: PreTrainedConfig | None = None
+    # Torch device for --behavior=policy.
+    device: str = "cpu"
+    # sac: folder for <task>.npz buffers and <task>_sac.zip models.
+    output_dir: Path = Path("outputs/sac_buffers")
+    # Dataset id for the LeRobotDataset written by scripted/random/policy.
+    repo_id: str = "local/sodp_collected"
+    # Dataset folder; unset = $HF_LEROBOT_HOME/<repo_id>. Never overwritten unless --overwrite=true.
+    root: Path | None = None
+    # Replace existing outputs.
+    overwrite: bool = False
+    # Push the dataset to the Hub as --repo_id (LeRobot's push_to_hub, with the v3.0 tag).
+    push_to_hub: bool = False
+    # With --push_to_hub: make the Hub repo private.
+    private: bool = False
+    # Show progress bars.
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        policy_path = parser.get_path_arg("policy")
+        if policy_path:
+            cli_overrides = parser.get_cli_overrides("policy") or []
+            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=cli_overrides)
+            self.policy.pretrained_path = Path(policy_path)
+        if self.behavior not in BEHAVIORS:
+            raise ValueError(f"--behavior must be one of {BEHAVIORS}, got {self.behavior!r}")
+        if self.behavior == "policy" and self.policy is None:
+            raise ValueError("--behavior=policy needs --policy.path=<checkpoint folder or Hub id>")
+        if self.n_episodes < 1:
+            raise ValueError(f"--n_episodes must be >= 1, got {self.n_episodes}")
+        if not 0.0 <= self.random_action_prob <= 1.0:
+            raise ValueError(f"--random_action_prob must be in [0, 1], got {self.random_action_prob}")
+        if self.noise < 0:
+            raise ValueError(f"--noise must be >= 0, got {self.noise}")
+        if self.sac.steps < 1:
+            raise ValueError(f"--sac.steps must be >= 1, got {self.sac.steps}")
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        """Lets the parser load the policy config from `--policy.path`."""
+        return ["policy"]
+
+    def output_root(self) -> Path:
+        if self.root is not None:
+            return Path(self.root)
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        return Path(HF_LEROBOT_HOME) / self.repo_id
+
+
+def collect_sac(cfg: CollectConfig) -> list[Path]:
+    """Train SAC per task; return the written <task>.npz buffers."""
+    from lerobot_sodp.data.collectors import train_sac
+
+    out = []
+    for i, task in enumerate(cfg.env.task_names()):
+        path = train_sac(
+            cfg.env.make_single_env(task),
+            task,
+            cfg.output_dir,
+            steps=cfg.sac.steps,
+            seed=cfg.seed + i,
+            learning_starts=cfg.sac.learning_starts,
+            batch_size=cfg.sac.batch_size,
+            learning_rate=cfg.sac.learning_rate,
+            net_arch=tuple(cfg.sac.net_arch),
+            gamma=cfg.sac.gamma,
+            save_sb3_buffer=cfg.sac.save_sb3_buffer,
+            overwrite=cfg.overwrite,
+            progress=cfg.progress,
+        )
+        logger.info(f"Saved the SAC replay buffer of {task} to {path}")
+        out.append(path)
+    return out
+
+
+def _behavior_factory(cfg: CollectConfig):
+    from lerobot_sodp.data import collectors
+
+    if cfg.behavior == "random":
+        return lambda task, seed: collectors.random_behavior(seed)
+    if cfg.behavior == "scripted":
+        return lambda task, seed: collectors.scripted_behavior(task, cfg.noise, cfg.random_action_prob, seed)
+    from lerobot_sodp.data.policy_behavior import policy_behavior
+
+    return policy_behavior(cfg.policy, cfg.env, cfg.device)
+
+
+def collect_dataset(cfg: CollectConfig) -> Path:
+    """Roll out the behaviour and write a LeRobotDataset; return its root."""
+    from lerobot_sodp.data.collectors import collect_episodes, env_features
+    from lerobot_sodp.data.writer import describe, write_dataset
+
+    root = cfg.output_root()
+    if root.exists() and not cfg.overwrite:
+        raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+    tasks = cfg.env.task_names()
+    probe = cfg.env.make_single_env(tasks[0])
+    features = env_features(probe)
+    probe.close()
+    provenance = {
+        "tool": "lerobot-sodp-collect",
+        "behavior": cfg.behavior,
+        "env": {"type": cfg.env.type, **{k: v for k, v in asdict(cfg.env).items() if k != "features"}},
+        "tasks": tasks,
+        "n_episodes_per_task": cfg.n_episodes,
+        "seed": cfg.seed,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+    if cfg.behavior == "scripted":
+        provenance.update(noise=cfg.noise, random_action_prob=cfg.random_action_prob)
+    if cfg.behavior == "policy":
+        provenance["policy_path"] = str(cfg.policy.pretrained_path)
+    episodes = collect_episodes(
+        cfg.env.make_single_env, tasks, _behavior_factory(cfg), cfg.n_episodes, cfg.seed, cfg.progress
+    )
+    write_dataset(
+        episodes,
+        repo_id=cfg.repo_id,
+        root=root,
+        fps=cfg.env.fps,
+        features=features,
+        overwrite=cfg.overwrite,
+        provenance=provenance,
+        show_progress=False,
+    )
+    if cfg.push_to_hub:
+        from lerobot_sodp.data.hub import push_dataset
+
+        push_dataset(cfg.repo_id, root, private=cfg.private, description=describe(provenance))
+    return root
+
+
+@parser.wrap()
+def _main(cfg: CollectConfig) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if cfg.behavior == "sac":
+            collect_sac(cfg)
+        else:
+            root = collect_dataset(cfg)
+            logger.info(f"Wrote the {cfg.behavior} dataset to {root}")
+    except (FileExistsError, ValueError) as err:
+        sys.exit(f"lerobot-sodp-collect: error: {err}")
+
+
+def main() -> None:
+    # draccus needs the choice type before any --env.* field: default it to metaworld_state.
+    if not any(arg.startswith(("--env.type", "--config_path")) for arg in sys.argv[1:]):
+        sys.argv.insert(1, "--env.type=metaworld_state")
+    _main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""`lerobot-sodp-convert`: replay buffers (MTDiff folders, flat npz, SB3 pickles, DP3 zarr) -> LeRobotDataset.
+
+Examples:
+    lerobot-sodp-convert --format=mtdiff --input=data/metaworld_mt50_sub_optimal --select=first:0.5 \
+        --repo_id=local/mt50_sub_optimal --root=outputs/datasets/mt50_sub_optimal
+    lerobot-sodp-convert --format=flat --input=outputs/sac_buffers --repo_id=local/mt10_sac --root=...
+    lerobot-sodp-convert --format=sb3 --input=buffer.pkl --trust_pickle=true --task=reach-v3 --root=...
+
+Every bad input stops the conversion with a message naming the file and key, and nothing is written:
+the dataset is built in a temporary sibling folder and moved to `--root` only when complete.
+"""
+
+import datetime
+import logging
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import draccus
+
+from lerobot_sodp.constants import METAWORLD_FPS
+from lerobot_sodp.data.formats import READERS, Source, get_reader
+from lerobot_sodp.data.select import parse_selection, select_episodes
+from lerobot_sodp.data.validate import SourceError
+from lerobot_sodp.data.writer import Episode, describe, write_dataset
+
+logger = logging.getLogger("lerobot_sodp.convert")
+
+
+@dataclass
+class ConvertConfig:
+    # Source layout: mtdiff (DIR/<task>/<i>.npz), flat (<task>.npz buffers), sb3 (SB3 replay-buffer pickle),
+    # dp3_zarr (DP3 point-cloud zarr). New formats register in lerobot_sodp/data/formats.py.
+    format: str = "mtdiff"
+    # Input folder or file (mtdiff: DIR; flat: a <task>.npz or a folder of them; sb3: the .pkl;
+    # dp3_zarr: the .zarr).
+    input: str = ""
+    # Per task, which whole episodes to keep: all, first:F or last:F (F in (0,1] of that task's transitions,
+    # rounded down, at least one episode). SODP pre-trains on first:0.5.
+    select: str = "all"
+    # Comma list of source task names to convert (mtdiff folders / flat buffer files); empty = all of them.
+    tasks: str = ""
+    # Task name for a single-file input (flat file, sb3 pickle, dp3_zarr); default: the file name
+    # without its suffix.
+    task: str = ""
+    # Expected observation width (Meta-World: 39); unset = taken from the first episode, then enforced.
+    obs_dim: int | None = None
+    # Expected action width (Meta-World: 4, Adroit door 28 / hammer 26 / pen 24); unset = taken from the
+    # first episode, then enforced.
+    action_dim: int | None = None
+    # dp3_zarr: point-cloud columns to keep, 3 (xyz) or 6 (xyz + rgb).
+    point_dim: int = 3
+    # sb3: allow unpickling the buffer (unpickling runs code: only for files you trust).
+    trust_pickle: bool = False
+    # Frames per second written to the dataset (Meta-World: 80).
+    fps: int = METAWORLD_FPS
+    # Dataset id (LeRobot repo_id, e.g. local/mt10_sub_optimal or user/name for the Hub).
+    repo_id: str = "local/sodp_dataset"
+    # Output folder; unset = $HF_LEROBOT_HOME/<repo_id>. Never overwritten unless --overwrite=true.
+    root: Path | None = None
+    # Replace an existing --root.
+    overwrite: bool = False
+    # Push the dataset to the Hugging Face Hub as --repo_id with LeRobot's push_to_hub (adds the v3.0 tag).
+    push_to_hub: bool = False
+    # With --push_to_hub: create the Hub repo private.
+    private: bool = False
+    # Show progress bars.
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.format not in READERS:
+            raise ValueError(f"--format={self.format!r} is not one of {sorted(READERS)}")
+        if not self.input:
+            raise ValueError("--input is required: the source folder or file to convert")
+        if self.point_dim not in (3, 6):
+            raise ValueError(f"--point_dim must be 3 (xyz) or 6 (xyz+rgb), got {self.point_dim}")
+        parse_selection(self.select)  # fail on a bad --select before reading anything
+
+    def output_root(self) -> Path:
+        if self.root is not None:
+            return Path(self.root)
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        return Path(HF_LEROBOT_HOME) / self.repo_id
+
+
+def selected_episodes(source: Source, select: str) -> tuple[list[list[int]], dict]:
+    """Per task, the episode indices `select` keeps, plus per-task counts for the provenance record."""
+    selection = parse_selection(select)
+    picks, counts = [], {}
+    for task in source.tasks:
+        idx = select_episodes(task.lengths, selection)
+        picks.append(idx)
+        counts[task.name] = {
+            "origin": task.origin,
+            "source_episodes": len(task.lengths),
+            "source_transitions": int(sum(task.lengths)),
+            "episodes": len(idx),
+            "transitions": int(sum(task.lengths[i] for i in idx)),
+            "episode_range": [idx[0], idx[-1]] if idx else None,
+        }
+    return picks, counts
+
+
+def iter_episodes(source: Source, picks: list[list[int]]) -> Iterator[Episode]:
+    """Episodes in task order then buffer order; a task's loader is released once its episodes are out."""
+    for task, idx in zip(source.tasks, picks):
+        for i in idx:
+            yield Episode(frames=task.load(i), task=task.name)
+        task.load = None  # drop the task's cached buffer before loading the next one
+
+
+def convert(cfg: ConvertConfig) -> Path:
+    """Run one conversion; return the dataset root."""
+    root = cfg.output_root()
+    if root.exists() and not cfg.overwrite:
+        raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+    source = get_reader(cfg.format)(cfg)
+    picks, counts = selected_episodes(source, cfg.select)
+    provenance = {
+        "tool": "lerobot-sodp-convert",
+        "format": cfg.format,
+        "input": os.path.abspath(cfg.input),
+        "selection": cfg.select,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "episodes": sum(c["episodes"] for c in counts.values()),
+        "transitions": sum(c["transitions"] for c in counts.values()),
+        "tasks": counts,
+        **source.provenance,
+    }
+    write_dataset(
+        iter_episodes(source, picks),
+        repo_id=cfg.repo_id,
+        root=root,
+        fps=source.fps,
+        features=source.features,
+        overwrite=cfg.overwrite,
+        provenance=provenance,
+        show_progress=cfg.progress,
+        total=provenance["episodes"],
+    )
+    logger.info(f"Wrote {provenance['episodes']} episodes, {provenance['transitions']} frames to {root}")
+    if cfg.push_to_hub:
+        from lerobot_sodp.data.hub import push_dataset
+
+        push_dataset(cfg.repo_id, root, private=cfg.private, description=describe(provenance))
+    return root
+
+
+@draccus.wrap()
+def _main(cfg: ConvertConfig) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logger.info(f"Converting with {asdict(cfg)}")
+    try:
+        convert(cfg)
+    except (SourceError, FileExistsError, ValueError) as err:
+        sys.exit(f"lerobot-sodp-convert: error: {err}")
+
+
+def main() -> None:
+    _main()
+
+
+if __name__ == "__main__":
+    main()
