@@ -7,13 +7,27 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: demo test lint venv clean-venv
+.PHONY: demo test lint venv sysdeps clean-venv
 
 venv: $(STAMP)
 
+# System libraries the wheels need but do not ship: Mesa's EGL (MuJoCo rendering on the CPU) and libusb
+# (open3d imports it). Installed with apt-get when missing and we are root; otherwise a clear error.
+SYSLIBS := libEGL_mesa.so.0:libegl-mesa0 libEGL.so.1:libegl1 libGL.so.1:libgl1 libusb-1.0.so.0:libusb-1.0-0
+sysdeps:
+	@missing=""; \
+	for pair in $(SYSLIBS); do lib=$${pair%%:*}; pkg=$${pair##*:}; \
+	  ldconfig -p | grep -q "$$lib" || missing="$$missing $$pkg"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing system libraries:$$missing libgl1-mesa-dri"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing libgl1-mesa-dri >/dev/null; \
+	  else echo "error: missing system libraries:$$missing (install them with your package manager)" >&2; exit 1; fi; \
+	fi
+
 # Find a Python >= 3.12, < 3.14: python3.12 / python3.13 on PATH (pyenv shims that refuse to run are
 # skipped), then pyenv-installed versions. Builds .venv and installs the project editable with dev extras.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml | sysdeps
 	@set -e; \
 	ok() { "$$1" -c 'import sys; sys.exit(0 if (3, 12) <= sys.version_info[:2] < (3, 14) else 1)' >/dev/null 2>&1; }; \
 	py=""; \
@@ -36,10 +50,10 @@ $(STAMP): pyproject.toml
 	"$(PY)" -m pip install -q -e '.[dev]'; \
 	touch "$(STAMP)"
 
-demo: $(STAMP)
+demo: $(STAMP) sysdeps
 	$(PY) -m lerobot_sodp.scripts.demo
 
-test: $(STAMP)
+test: $(STAMP) sysdeps
 	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q
 
 lint: $(STAMP)

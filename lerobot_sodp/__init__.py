@@ -5,8 +5,9 @@ and our env configs (`metaworld_state`, `adroit`). Heavy modules (torch nets, Mu
 """
 
 from lerobot_sodp.configuration_sodp import SODPConfig
+from lerobot_sodp.envs.adroit_config import AdroitEnvConfig
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["MetaworldStateEnvConfig", "SODPConfig", "__version__"]
+__all__ = ["AdroitEnvConfig", "MetaworldStateEnvConfig", "SODPConfig", "__version__"]

@@ -187,7 +187,6 @@ def _array_keys(group, prefix: str = "") -> list[str]:
 
 
 def _fps(cfg) -> int:
-    """Adroit's control rate (100 Hz) unless --fps was changed from the converter's Meta-World default."""
-    from lerobot_sodp.constants import METAWORLD_FPS
+    """Adroit's control rate (100 Hz) unless --fps is given."""
 
-    return ADROIT_FPS if cfg.fps in (None, METAWORLD_FPS) else int(cfg.fps)
+    return ADROIT_FPS if cfg.fps is None else int(cfg.fps)

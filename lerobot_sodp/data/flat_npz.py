@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_sodp.constants import ACTION, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
+from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
 from lerobot_sodp.data.formats import Source, SourceTask, replay_features
 from lerobot_sodp.data.npz_header import npz_headers
 from lerobot_sodp.data.validate import SourceError, check_array, check_flags, check_lengths, load_npz
@@ -93,7 +93,12 @@ def read_flat(cfg) -> Source:
             )
         )
     features = replay_features(obs_dim, act_dim, bool(has_success))
-    return Source(features=features, fps=cfg.fps, tasks=tasks, provenance={"partial_last_episode": tails})
+    return Source(
+        features=features,
+        fps=cfg.fps or METAWORLD_FPS,
+        tasks=tasks,
+        provenance={"partial_last_episode": tails},
+    )
 
 
 def _loader(path: Path, starts: np.ndarray, ends: np.ndarray, obs_dim: int, act_dim: int, has_success: bool):

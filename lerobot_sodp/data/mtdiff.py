@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_sodp.constants import ACTION, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
+from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
 from lerobot_sodp.data.formats import Source, SourceTask, replay_features
 from lerobot_sodp.data.npz_header import npz_headers
 from lerobot_sodp.data.validate import SourceError, check_array, check_flags, check_lengths, load_npz
@@ -92,7 +92,7 @@ def read_mtdiff(cfg) -> Source:
         )
     features = replay_features(obs_dim, act_dim, bool(has_success))
     provenance = {"episode_files": sum(len(t.lengths) for t in tasks)}
-    return Source(features=features, fps=cfg.fps, tasks=tasks, provenance=provenance)
+    return Source(features=features, fps=cfg.fps or METAWORLD_FPS, tasks=tasks, provenance=provenance)
 
 
 def _first(shapes: dict, keys: tuple[str, ...]) -> str:

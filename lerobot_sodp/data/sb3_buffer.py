@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_sodp.constants import ACTION, NEXT_DONE, NEXT_REWARD, OBS_STATE
+from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, OBS_STATE
 from lerobot_sodp.data.flat_npz import episode_ends
 from lerobot_sodp.data.formats import Source, SourceTask, replay_features
 from lerobot_sodp.data.validate import SourceError, check_array, check_flags
@@ -91,7 +91,7 @@ def read_sb3(cfg) -> Source:
     act_dim = frames_list[0][ACTION].shape[1]
     return Source(
         features=replay_features(obs_dim, act_dim, has_success=False),
-        fps=cfg.fps,
+        fps=cfg.fps or METAWORLD_FPS,
         tasks=[task],
         provenance={"sb3_buffer_size": int(buf.buffer_size), "sb3_full": bool(buf.full), "n_envs": n_envs},
     )

@@ -117,8 +117,12 @@ class CollectConfig:
 
 
 def collect_sac(cfg: CollectConfig) -> list[Path]:
-    """Train SAC per task; return the written <task>.npz buffers."""
-    from lerobot_sodp.data.collectors import train_sac
+    """Train SAC per task; return the written buffers (<task>.npz; Adroit: <task>.zarr with point clouds)."""
+    if cfg.env.type == "adroit":
+        # state SAC acts; the point clouds are recorded too, in DP3's zarr layout
+        from lerobot_sodp.data.adroit_sac import train_sac_pointcloud as train_sac
+    else:
+        from lerobot_sodp.data.collectors import train_sac
 
     out = []
     for i, task in enumerate(cfg.env.task_names()):

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import draccus
 
-from lerobot_sodp.constants import METAWORLD_FPS
 from lerobot_sodp.data.formats import READERS, Source, get_reader
 from lerobot_sodp.data.select import parse_selection, select_episodes
 from lerobot_sodp.data.validate import SourceError
@@ -54,8 +53,8 @@ class ConvertConfig:
     point_dim: int = 3
     # sb3: allow unpickling the buffer (unpickling runs code: only for files you trust).
     trust_pickle: bool = False
-    # Frames per second written to the dataset (Meta-World: 80).
-    fps: int = METAWORLD_FPS
+    # Frames per second written to the dataset; unset = the format's own rate (Meta-World 80, Adroit 100).
+    fps: int | None = None
     # Dataset id (LeRobot repo_id, e.g. local/mt10_sub_optimal or user/name for the Hub).
     repo_id: str = "local/sodp_dataset"
     # Output folder; unset = $HF_LEROBOT_HOME/<repo_id>. Never overwritten unless --overwrite=true.
