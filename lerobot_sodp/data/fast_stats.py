@@ -51,10 +51,10 @@ def feature_stats(array: np.ndarray) -> dict[str, np.ndarray]:
     inner = np.clip(idx, 1, NUM_BINS - 1)
     count_before = cumsum[rows, inner - 1]
     count_in_bin = cumsum[rows, inner] - count_before
-    with np.errstate(divide="ignore", invalid="ignore"):
-        fraction = (targets[None, :] - count_before) / count_in_bin
     left = edges[rows, inner]
-    values = np.where(count_in_bin == 0, left, left + fraction * (edges[rows, inner + 1] - left))
+    with np.errstate(divide="ignore", invalid="ignore"):  # empty bins give inf/nan, replaced by `left`
+        fraction = (targets[None, :] - count_before) / count_in_bin
+        values = np.where(count_in_bin == 0, left, left + fraction * (edges[rows, inner + 1] - left))
     values = np.where(idx == 0, edges[:, :1], values)
     values = np.where(idx >= NUM_BINS, edges[:, -1:], values)
     for q, key in enumerate(_Q_KEYS):
