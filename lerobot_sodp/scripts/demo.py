@@ -148,7 +148,7 @@ def main(cfg: DemoConfig) -> None:
             "--policy.device=cpu",
             f"--steps={cfg.steps}",
             f"--batch_size={cfg.batch_size}",
-            "--num_workers=1",
+            "--num_workers=2",
             f"--save_freq={cfg.steps}",
             f"--log_freq={max(cfg.steps // 10, 1)}",
             f"--seed={cfg.seed}",
