@@ -50,7 +50,14 @@ class DemoConfig:
 def run_step(title: str, args: list[str], log: Path) -> None:
     """Run one CLI with its own progress bar on the terminal; its full log goes to `log`."""
     print(f"\n=== {title}\n    $ {' '.join(args)}\n    (log: {log})", flush=True)
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "WANDB_MODE": "disabled"}
+    # One intra-op thread: the CPU-sized planner gains nothing from more, and oversubscribed OpenMP threads
+    # slow training by an order of magnitude when the other core is busy (data-loading workers, envs).
+    env = {
+        **os.environ,
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "WANDB_MODE": "disabled",
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+    }
     exe = Path(sys.executable).parent / args[0]
     with open(log, "w") as fh:
         proc = subprocess.Popen(

@@ -1,0 +1,94 @@
+"""Fine-tune throughput vs raw env throughput on the same envs (issue 5 goal: >= 50%).
+
+    .venv/bin/python eval/bench_finetune.py --policy_path=CKPT [--task=reach-v3 --n_envs=2 --iterations=2]
+
+Raw: random actions through the same chunked AsyncVectorEnv (one IPC per chunk, as the fine-tuner uses).
+Fine-tune: full iterations of the trainer (rollout with chain recording + PPO/BC update), seeding disabled.
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--policy_path", required=True)
+    ap.add_argument("--task", default="reach-v3")
+    ap.add_argument("--n_envs", type=int, default=2)
+    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--torch_threads", type=int, default=1)
+    args = ap.parse_args()
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_sodp  # noqa: F401
+    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
+    from lerobot_sodp.finetune.rollout import vec_reset, vec_step
+    from lerobot_sodp.finetune.trainer import Finetuner
+
+    torch.set_num_threads(args.torch_threads)
+    policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=["--device=cpu"])
+    policy.pretrained_path = Path(args.policy_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = FinetunePipelineConfig(
+            env=MetaworldStateEnvConfig(task=args.task),
+            policy=policy,
+            finetune=FinetuneConfig(
+                n_envs=args.n_envs,
+                n_init_episodes=0,
+                eval_freq=-1,
+                save_freq=0,
+                torch_threads=args.torch_threads,
+            ),
+            output_dir=Path(tmp) / "run",
+        )
+        trainer = Finetuner(cfg)
+        try:
+            vec = trainer.train_env
+            chunk_shape = vec.single_action_space.shape
+            rng = np.random.default_rng(0)
+            vec_reset(vec, list(range(args.n_envs)), None)
+            steps, t0 = 0, time.perf_counter()
+            for _ in range(trainer.n_steps * args.iterations):
+                actions = rng.uniform(-1, 1, size=(args.n_envs, *chunk_shape)).astype(np.float32)
+                _, _, _, _, info = vec_step(vec, actions, None)
+                steps += int(np.sum(info["chunk_env_steps"]))
+            raw = steps / (time.perf_counter() - t0)
+
+            steps, t_roll, t_upd = 0, 0.0, 0.0
+            for _ in range(args.iterations):
+                t0 = time.perf_counter()
+                trainer.rollout()
+                t1 = time.perf_counter()
+                adv, ret, _ = trainer.advantages(trainer.storage)
+                trainer.update(trainer.storage, adv, ret)
+                t_upd += time.perf_counter() - t1
+                t_roll += t1 - t0
+                steps += int(trainer.storage.env_steps.sum())
+            ft = steps / (t_roll + t_upd)
+        finally:
+            trainer.close()
+    print(
+        f"task={args.task} n_envs={args.n_envs} iterations={args.iterations} "
+        f"torch_threads={args.torch_threads}"
+    )
+    print(f"raw env steps/s (random actions, same chunked async envs): {raw:.0f}")
+    print(f"fine-tune env steps/s (rollout + update):                  {ft:.0f}")
+    print(f"  rollout {t_roll:.1f} s, update {t_upd:.1f} s, {steps} env steps")
+    print(f"ratio: {100 * ft / raw:.0f}% (goal >= 50%)")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

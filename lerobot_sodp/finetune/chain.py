@@ -1,0 +1,73 @@
+"""Which network runs which denoising step (as DPPO makes explicit).
+
+`policy.model` is the fine-tuned copy; `frozen` is the pre-trained planner, never updated. With
+`ft_denoising_steps = K'`, the first S - K' steps of the S-step chain run `frozen` and only the last K' run
+(and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl` regulariser.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor
+
+from lerobot_sodp import diffusion
+
+
+class FineTunedChain:
+    def __init__(self, policy, ft_denoising_steps: int | None = None, frozen=None):
+        self.policy = policy
+        self.num_steps = policy.config.num_inference_steps
+        k_ft = self.num_steps if ft_denoising_steps is None else ft_denoising_steps
+        if not 1 <= k_ft <= self.num_steps:
+            raise ValueError(
+                f"ft_denoising_steps must be in [1, num_inference_steps={self.num_steps}], "
+                f"got {ft_denoising_steps}"
+            )
+        # Step indices of the chain (0 = the noisiest step a^K -> a^{K-1}) that the fine-tuned copy runs.
+        self.ft_indices = list(range(self.num_steps - k_ft, self.num_steps))
+        self.frozen = (
+            (frozen if frozen is not None else copy.deepcopy(policy.model)).requires_grad_(False).eval()
+        )
+
+    @property
+    def model(self):
+        return self.policy.model
+
+    @property
+    def n_frozen_steps(self) -> int:
+        return self.num_steps - len(self.ft_indices)
+
+    @torch.no_grad()
+    def sample(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K')."""
+        cond = self.policy.encode_observations(obs, self.model)
+        if self.n_frozen_steps == 0:
+            out = self.policy.sample_chain(cond, net=self.model)
+            return out.chain, out.log_probs
+        cfg = self.policy.config
+        frozen_cond = self.policy.encode_observations(obs, self.frozen)
+        frozen_timesteps = set(self.policy.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
+
+        def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
+            if t in frozen_timesteps:
+                return self.frozen.eps(x, t, frozen_cond)
+            return self.model.eps(x, t, cond)
+
+        out = diffusion.sample(
+            eps,
+            cond,
+            self.policy.schedule,
+            shape=(cfg.horizon, cfg.action_feature.shape[0]),
+            num_steps=self.num_steps,
+            eta=cfg.chain_eta,
+            min_std=cfg.chain_min_std,
+            record_chain=True,
+        )
+        return out.chain, out.log_probs[:, self.ft_indices]
+
+    def log_probs(self, obs: dict[str, Tensor], chain: Tensor) -> Tensor:
+        """log pi_theta at the fine-tuned steps (B, K') under the current weights (with grad)."""
+        cond = self.policy.encode_observations(obs, self.model)
+        return self.policy.chain_log_probs(cond, chain, net=self.model, step_indices=self.ft_indices)

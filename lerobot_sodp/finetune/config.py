@@ -1,0 +1,222 @@
+"""Configs of `lerobot-sodp-finetune`: the fine-tune hyperparameters (`--finetune.*`) and the pipeline around
+them.
+
+Every field has a one-line comment; defaults follow SODP.md §3 and DPPO where the paper is silent
+(**[ours]**).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot import envs, policies  # noqa: F401  (registers LeRobot's env/policy choices for draccus)
+from lerobot.configs import parser
+from lerobot.configs.policies import PreTrainedConfig
+
+OBJECTIVES = ("ppo", "bc_only")
+ADVANTAGES = ("whiten", "gae")
+REGULARISERS = ("bc", "none", "kl", "pretrain")
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class PretrainDatasetConfig:
+    # LeRobotDataset repo id of the pre-training data (used by --finetune.reg=pretrain only).
+    repo_id: str = "local/pretrain"
+    # Local root of that dataset (required for reg=pretrain: there is no network at run time).
+    root: str | None = None
+
+
+@dataclass
+class FinetuneConfig:
+    # ---- Rollouts
+    # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks).
+    n_envs: int = 4
+    # Fine-tuning budget in environment steps, summed over processes (the target-buffer seeding is extra).
+    total_env_steps: int = 100_000
+    # Chunks per env per iteration; None = one full episode (ceil(episode_length / n_action_steps)).
+    n_steps: int | None = None
+    # Use gymnasium's AsyncVectorEnv (one worker process per env) instead of SyncVectorEnv.
+    async_envs: bool = True
+    # Seconds a vector-env call may take before the workers are declared hung and restarted.
+    env_timeout_s: float = 120.0
+    # How many times per run crashed/hung env workers are restarted before giving up.
+    max_env_restarts: int = 5
+    # Scale applied to the chunk reward (sum of env rewards over the executed steps) before advantages.
+    reward_scale: float = 1.0
+
+    # ---- Objective
+    # `ppo`: clipped surrogate over the denoising chain + regulariser; `bc_only`: the regulariser alone.
+    objective: str = "ppo"
+    # Weight of the PPO term (0 is the same as objective=bc_only).
+    ppo_weight: float = 1.0
+    # `whiten`: per-batch whitened chunk reward (DDPO, the SODP default); `gae`: GAE over chunks + critic.
+    advantage: str = "whiten"
+    # Discount per chunk for gae.
+    gamma: float = 0.99
+    # GAE lambda.
+    gae_lambda: float = 0.95
+    # Hidden width of the state critic (gae only).
+    critic_hidden_dim: int = 256
+    # Learning rate of the critic (gae only).
+    critic_lr: float = 1e-3
+    # Weight of the critic's squared-error loss (gae only).
+    value_coef: float = 0.5
+    # PPO clip range of the per-denoising-step ratio (DPPO clips tightly: each step's ratio is sharp).
+    clip_eps: float = 0.01
+    # Per-denoising-step std floor of the sampler during fine-tuning (overrides --policy.chain_min_std).
+    min_std: float = 0.1
+    # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
+    ft_denoising_steps: int | None = None
+    # Passes over each iteration's rollout batch.
+    update_epochs: int = 5
+    # Rollout samples (chunks) per gradient step.
+    minibatch_size: int = 256
+    # Adam learning rate of the planner.
+    lr: float = 1e-5
+    # Gradient-norm clip (planner and critic together).
+    max_grad_norm: float = 1.0
+    # Stop an iteration's epochs early when approx-KL exceeds this (None = never).
+    target_kl: float | None = None
+
+    # ---- Regulariser (SODP's contribution is `bc`)
+    # `bc`: L_pre on the target buffer; `none`; `kl`: per-step Gaussian KL to the frozen pre-trained model;
+    # `pretrain`: L_pre on the pre-training dataset.
+    reg: str = "bc"
+    # lambda, the weight of the regulariser.
+    bc_weight: float = 1.0
+    # Samples per regulariser batch (bc and pretrain); None = minibatch_size.
+    reg_batch_size: int | None = None
+    # Rollouts of the pre-trained planner that seed the target buffer (successful ones are kept).
+    n_init_episodes: int = 10
+    # Capacity of the target buffer in (observation window, chunk) pairs, FIFO.
+    target_size: int = 50_000
+    # Pre-training dataset for reg=pretrain.
+    pretrain_dataset: PretrainDatasetConfig = field(default_factory=PretrainDatasetConfig)
+
+    # ---- Evaluation, checkpoints, logging
+    # Evaluate with deterministic DDIM every this many iterations (0 = only at the end; -1 = never).
+    eval_freq: int = 10
+    # Evaluation episodes (on separate envs, fixed seeds).
+    n_eval_episodes: int = 10
+    # Parallel evaluation envs; None = min(n_envs, n_eval_episodes).
+    n_eval_envs: int | None = None
+    # Save a checkpoint every this many iterations (0 = only at the end).
+    save_freq: int = 10
+    # torch intra-op threads of the learner (None = torch's default).
+    torch_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"--finetune.objective must be one of {OBJECTIVES}, got '{self.objective}'.")
+        if self.advantage not in ADVANTAGES:
+            raise ValueError(f"--finetune.advantage must be one of {ADVANTAGES}, got '{self.advantage}'.")
+        if self.reg not in REGULARISERS:
+            raise ValueError(f"--finetune.reg must be one of {REGULARISERS}, got '{self.reg}'.")
+        if self.objective == "bc_only":
+            self.ppo_weight = 0.0
+        if self.ppo_weight == 0.0 and (self.reg == "none" or self.bc_weight == 0.0):
+            raise ValueError(
+                "Nothing to optimise: ppo_weight=0 (bc_only) needs a regulariser with bc_weight > 0."
+            )
+        if self.reg == "pretrain" and not self.pretrain_dataset.root:
+            raise ValueError(
+                "--finetune.reg=pretrain needs --finetune.pretrain_dataset.root=<LeRobotDataset root>."
+            )
+        for name in ("n_envs", "total_env_steps", "update_epochs", "minibatch_size", "target_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--finetune.{name} must be >= 1, got {getattr(self, name)}.")
+        if self.n_init_episodes < 0:
+            raise ValueError(f"--finetune.n_init_episodes must be >= 0, got {self.n_init_episodes}.")
+        if not 0.0 < self.clip_eps < 1.0:
+            raise ValueError(f"--finetune.clip_eps must be in (0, 1), got {self.clip_eps}.")
+        if self.min_std <= 0:
+            raise ValueError(f"--finetune.min_std must be > 0 (PPO needs log-probs), got {self.min_std}.")
+        if self.ft_denoising_steps is not None and self.ft_denoising_steps < 1:
+            raise ValueError(f"--finetune.ft_denoising_steps must be >= 1, got {self.ft_denoising_steps}.")
+
+    @property
+    def uses_target_buffer(self) -> bool:
+        return self.reg == "bc"
+
+
+def resolve_policy_path(path_or_repo: str) -> Path:
+    """A local folder as is; otherwise a Hub model id, fetched with snapshot_download (offline: the cache)."""
+    local = Path(path_or_repo).expanduser()
+    if local.is_dir():
+        return local
+    from huggingface_hub import snapshot_download
+
+    try:
+        return Path(
+            snapshot_download(repo_id=path_or_repo, allow_patterns=["*.json", "*.safetensors", "*.md"])
+        )
+    except Exception as e:  # noqa: BLE001 - re-raised with the two places we looked
+        raise FileNotFoundError(
+            f"--policy.path='{path_or_repo}' is neither a local folder nor a Hub model id available here "
+            f"(online or in the huggingface_hub cache): {e}"
+        ) from e
+
+
+@dataclass
+class FinetunePipelineConfig:
+    # Env to fine-tune on (any registered EnvConfig: metaworld_state, adroit, ...); one task.
+    env: envs.EnvConfig
+    # The pre-trained SODP policy: set with --policy.path=<folder or Hub id> (plus --policy.* overrides).
+    policy: PreTrainedConfig | None = None
+    # Fine-tune hyperparameters.
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    # Run folder (checkpoints/, metrics.csv, learning_curve.png); must not exist unless --resume=true.
+    output_dir: Path | None = None
+    # Seed of envs, sampling and minibatches (each process adds its rank).
+    seed: int = 1000
+    # Continue from <output_dir>/checkpoints/last (optimizer, RNG, buffers, critic restored).
+    resume: bool = False
+    # Push the final checkpoint (with processors and a model card) to the Hub as --repo_id.
+    push_to_hub: bool = False
+    # Hub model id for --push_to_hub.
+    repo_id: str | None = None
+    # Create the Hub repo private.
+    private: bool = False
+
+    def __post_init__(self) -> None:
+        policy_path = parser.get_path_arg("policy")
+        if policy_path:
+            cli_overrides = parser.get_cli_overrides("policy") or []
+            local = resolve_policy_path(policy_path)
+            self.policy = PreTrainedConfig.from_pretrained(local, cli_overrides=cli_overrides)
+            self.policy.pretrained_path = local
+        elif self.resume and self.output_dir is not None:
+            last = Path(self.output_dir) / "checkpoints" / "last" / "pretrained_model"
+            if last.is_dir():
+                cli_overrides = parser.get_cli_overrides("policy") or []
+                self.policy = PreTrainedConfig.from_pretrained(last, cli_overrides=cli_overrides)
+                self.policy.pretrained_path = last
+
+    def validate(self) -> None:
+        if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
+            raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
+        if self.policy.type != "sodp":
+            raise ValueError(
+                f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."
+            )
+        if self.output_dir is None:
+            raise ValueError("Give --output_dir=<run folder>.")
+        if self.push_to_hub and not self.repo_id:
+            raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
+        out = Path(self.output_dir)
+        if self.resume:
+            if not (out / "checkpoints" / "last").exists():
+                raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
+        elif out.exists() and any(out.iterdir()):
+            raise FileExistsError(
+                f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
+                "or choose a new folder."
+            )
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]

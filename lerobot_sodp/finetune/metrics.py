@@ -1,0 +1,111 @@
+"""Per-iteration metrics: a CSV row per iteration and a PNG learning curve (success rate vs env steps)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+COLUMNS = (
+    "iteration",
+    "phase",
+    "env_steps",
+    "seed_env_steps",
+    "episodes",
+    "success_rate",
+    "mean_return",
+    "mean_chunk_reward",
+    "loss_total",
+    "loss_ppo",
+    "loss_reg",
+    "loss_value",
+    "approx_kl",
+    "clipfrac",
+    "ratio_mean",
+    "ratio_min",
+    "ratio_max",
+    "explained_variance",
+    "grad_norm",
+    "updates",
+    "skipped_updates",
+    "target_buffer_size",
+    "target_buffer_episodes",
+    "eval_success_rate",
+    "eval_return",
+    "env_restarts",
+    "env_steps_per_s",
+)
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return str(value)
+
+
+class MetricsLog:
+    """Appends rows to `metrics.csv`; on resume, rows after the resumed iteration are dropped first."""
+
+    def __init__(self, path: Path, resume_iteration: int | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if resume_iteration is not None and self.path.exists():
+            rows = [r for r in read_metrics(self.path) if int(r["iteration"]) <= resume_iteration]
+            self._write_all(rows)
+        elif not self.path.exists():
+            self._write_all([])
+
+    def _write_all(self, rows: list[dict]) -> None:
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS)
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: row.get(k, "") for k in COLUMNS})
+        os.replace(tmp, self.path)
+
+    def append(self, row: dict) -> None:
+        unknown = set(row) - set(COLUMNS)
+        if unknown:
+            raise KeyError(f"unknown metrics columns {sorted(unknown)}")
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=COLUMNS).writerow({k: _fmt(row.get(k)) for k in COLUMNS})
+
+
+def read_metrics(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def plot_learning_curve(csv_path: Path, png_path: Path, title: str = "") -> Path:
+    """Success rate (training episodes and deterministic evaluation) against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(csv_path)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    train = [(float(r["env_steps"]), float(r["success_rate"])) for r in rows if r["success_rate"] != ""]
+    evals = [
+        (float(r["env_steps"]), float(r["eval_success_rate"])) for r in rows if r["eval_success_rate"] != ""
+    ]
+    if train:
+        ax.plot(*zip(*train), label="training rollouts (stochastic)", alpha=0.7)
+    if evals:
+        ax.plot(*zip(*evals), "o-", label="evaluation (deterministic DDIM)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    ax.set_title(title)
+    fig.tight_layout()
+    tmp = Path(png_path).with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png_path)
+    return Path(png_path)

@@ -1,0 +1,289 @@
+"""Vectorised rollouts with chain recording, and deterministic-DDIM evaluation.
+
+Each env is wrapped in `ChunkEnv`, which executes a whole action chunk per call (one IPC round trip per chunk
+in an AsyncVectorEnv) and returns the policy's observation window: the last T_o observations, padded at reset
+by repeating the first one, exactly as `SODPPolicy.select_action`'s queues do. `ChunkEnv` also resets itself
+at the end of an episode and reports the episode's outcome in `info`, so every stored record is one clean
+chunk.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from lerobot.envs.utils import preprocess_observation
+from torch import Tensor
+
+from lerobot_sodp.envs.vector import make_vector_env
+
+
+class EnvWorkerError(RuntimeError):
+    """An env worker died, hung past the timeout or raised: the trainer restarts the workers."""
+
+
+class RolloutInterruptedError(Exception):
+    """SIGINT/SIGTERM arrived during a rollout; the trainer checkpoints the last completed iteration."""
+
+
+class ChunkEnv(gym.Wrapper):
+    """One step = one executed chunk (n_action_steps, A); observations = the last n_obs_steps frames."""
+
+    def __init__(self, env: gym.Env, n_obs_steps: int, n_action_steps: int):
+        super().__init__(env)
+        if not isinstance(env.observation_space, spaces.Dict):
+            raise TypeError(f"ChunkEnv needs dict observations, got {type(env.observation_space).__name__}")
+        self.n_obs_steps, self.n_action_steps = n_obs_steps, n_action_steps
+        self.observation_space = spaces.Dict(
+            {
+                k: spaces.Box(
+                    np.broadcast_to(s.low, (n_obs_steps, *s.shape)).astype(s.dtype),
+                    np.broadcast_to(s.high, (n_obs_steps, *s.shape)).astype(s.dtype),
+                    dtype=s.dtype,
+                )
+                for k, s in env.observation_space.spaces.items()
+            }
+        )
+        inner = env.action_space
+        self.action_space = spaces.Box(
+            np.broadcast_to(inner.low, (n_action_steps, *inner.shape)).astype(inner.dtype),
+            np.broadcast_to(inner.high, (n_action_steps, *inner.shape)).astype(inner.dtype),
+            dtype=inner.dtype,
+        )
+        self._history: deque = deque(maxlen=n_obs_steps)
+        self._episode_return, self._episode_length, self._episode_success = 0.0, 0, False
+
+    def _window(self) -> dict[str, np.ndarray]:
+        return {k: np.stack([o[k] for o in self._history]) for k in self._history[0]}
+
+    def _start_episode(self, obs: dict) -> None:
+        self._history.clear()
+        self._history.extend([obs] * self.n_obs_steps)
+        self._episode_return, self._episode_length, self._episode_success = 0.0, 0, False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._start_episode(obs)
+        return self._window(), self._info(info, 0.0, 0, False, False, False)
+
+    def _info(
+        self, info: dict, reward: float, n: int, chunk_success: bool, terminated: bool, done: bool
+    ) -> dict:
+        return {
+            "is_success": bool(info.get("is_success", False)),
+            "chunk_success": chunk_success,
+            "chunk_env_steps": n,
+            "terminated": terminated,
+            "episode_done": done,
+            "episode_return": self._episode_return,
+            "episode_success": self._episode_success,
+            "episode_length": self._episode_length,
+        }
+
+    def step(self, chunk: np.ndarray):
+        chunk = np.clip(
+            np.asarray(chunk, dtype=np.float32), self.env.action_space.low, self.env.action_space.high
+        )
+        total, n, chunk_success, terminated, truncated, info = 0.0, 0, False, False, False, {}
+        for action in chunk:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            n += 1
+            total += float(reward)
+            chunk_success = chunk_success or bool(info.get("is_success", False))
+            self._history.append(obs)
+            if terminated or truncated:
+                break
+        self._episode_return += total
+        self._episode_length += n
+        self._episode_success = self._episode_success or chunk_success
+        done = bool(terminated or truncated)
+        out_info = self._info(info, total, n, chunk_success, bool(terminated), done)
+        if done:  # reset here: the vector env never auto-resets, records stay one chunk each
+            obs, _ = self.env.reset()
+            self._start_episode(obs)
+        return self._window(), total, False, False, out_info
+
+
+def make_chunk_vector_env(
+    make_one: Callable[[], gym.Env], n_envs: int, n_obs_steps: int, n_action_steps: int, use_async: bool
+) -> gym.vector.VectorEnv:
+    return make_vector_env(
+        _ChunkEnvFactory(make_one, n_obs_steps, n_action_steps), n_envs=n_envs, use_async=use_async
+    )
+
+
+@dataclass
+class _ChunkEnvFactory:
+    """Picklable env factory for AsyncVectorEnv workers."""
+
+    make_one: Callable[[], gym.Env]
+    n_obs_steps: int
+    n_action_steps: int
+
+    def __call__(self) -> gym.Env:
+        return ChunkEnv(self.make_one(), self.n_obs_steps, self.n_action_steps)
+
+
+def vec_reset(vec: gym.vector.VectorEnv, seeds: list[int], timeout: float | None):
+    try:
+        if isinstance(vec, gym.vector.AsyncVectorEnv):
+            vec.reset_async(seed=seeds)
+            return vec.reset_wait(timeout=timeout)
+        return vec.reset(seed=seeds)
+    except Exception as e:
+        raise EnvWorkerError(f"env reset failed: {type(e).__name__}: {e}") from e
+
+
+def vec_step(vec: gym.vector.VectorEnv, actions: np.ndarray, timeout: float | None):
+    try:
+        if isinstance(vec, gym.vector.AsyncVectorEnv):
+            vec.step_async(actions)
+            return vec.step_wait(timeout=timeout)
+        return vec.step(actions)
+    except Exception as e:
+        raise EnvWorkerError(f"env step failed: {type(e).__name__}: {e}") from e
+
+
+class ObservationAdapter:
+    """Env observation windows -> normalised LeRobot batches (B, T_o, ...), with LeRobot's key mapping and the
+    checkpoint's own preprocessor (so fine-tuning sees exactly what lerobot-eval feeds the policy)."""
+
+    def __init__(self, preprocessor, keys: list[str]):
+        self.preprocessor, self.keys = preprocessor, keys
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> dict[str, Tensor]:
+        batch = preprocess_observation(obs)
+        missing = [k for k in self.keys if k not in batch]
+        if missing:
+            raise KeyError(
+                f"env observations {sorted(obs)} map to {sorted(batch)}; the policy needs {missing}"
+            )
+        out = self.preprocessor({k: batch[k] for k in self.keys})
+        return {k: out[k] for k in self.keys}
+
+
+@dataclass
+class RolloutStorage:
+    """One iteration's on-policy data, allocated once. T = n_steps chunks per env, N = n_envs,
+    S = chain steps."""
+
+    obs: dict[str, Tensor]  # obs[k][T, N, T_o, ...] normalised observation windows
+    chains: Tensor  # [T, N, S+1, H, A] denoising chains, chains[:, :, 0] = a^K, chains[:, :, -1] = a^0
+    log_probs: Tensor  # [T, N, K'] old log-probs at the fine-tuned denoising steps
+    rewards: Tensor  # [T, N] chunk reward: sum of env rewards over the executed steps
+    dones: Tensor  # [T, N] the episode ended during this chunk
+    chunk_success: Tensor  # [T, N] some step of this chunk succeeded
+    env_steps: Tensor  # [T, N] env steps executed by this chunk (< n_action_steps at episode ends)
+    next_obs: dict[str, Tensor]  # next_obs[k][N, T_o, ...] windows after the last chunk (critic bootstrap)
+
+    @classmethod
+    def allocate(
+        cls, n_steps: int, n_envs: int, obs_shapes: dict[str, tuple], chain_shape: tuple, n_ft_steps: int
+    ) -> RolloutStorage:
+        return cls(
+            obs={k: torch.zeros((n_steps, n_envs, *s)) for k, s in obs_shapes.items()},
+            chains=torch.zeros((n_steps, n_envs, *chain_shape)),
+            log_probs=torch.zeros((n_steps, n_envs, n_ft_steps)),
+            rewards=torch.zeros((n_steps, n_envs)),
+            dones=torch.zeros((n_steps, n_envs), dtype=torch.bool),
+            chunk_success=torch.zeros((n_steps, n_envs), dtype=torch.bool),
+            env_steps=torch.zeros((n_steps, n_envs), dtype=torch.long),
+            next_obs={k: torch.zeros((n_envs, *s)) for k, s in obs_shapes.items()},
+        )
+
+    @property
+    def n_steps(self) -> int:
+        return self.rewards.shape[0]
+
+
+def executed_actions(chunks: Tensor, n_obs_steps: int, n_action_steps: int) -> Tensor:
+    """The executed part of a chunk: it starts at the oldest observation step (Diffusion Policy
+    convention)."""
+    start = n_obs_steps - 1
+    return chunks[:, start : start + n_action_steps]
+
+
+@torch.no_grad()
+def collect(
+    vec: gym.vector.VectorEnv,
+    seeds: list[int],
+    chain,
+    adapter: ObservationAdapter,
+    postprocessor,
+    storage: RolloutStorage,
+    timeout: float | None,
+    should_stop: Callable[[], bool] | None = None,
+) -> list[dict]:
+    """Rollout phase: reset with `seeds`, run storage.n_steps chunks per env, fill `storage`.
+
+    Returns the episodes that ended in this rollout: [{"success", "return", "length"}].
+    """
+    cfg = chain.policy.config
+    raw, _ = vec_reset(vec, seeds, timeout)
+    obs = adapter(raw)
+    episodes = []
+    for t in range(storage.n_steps):
+        if should_stop is not None and should_stop():
+            raise RolloutInterruptedError
+        chains, log_probs = chain.sample(obs)
+        actions = postprocessor(executed_actions(chains[:, -1], cfg.n_obs_steps, cfg.n_action_steps))
+        raw, reward, _, _, info = vec_step(vec, actions.cpu().numpy(), timeout)
+        for k in storage.obs:
+            storage.obs[k][t] = obs[k].cpu()
+        storage.chains[t] = chains.cpu()
+        storage.log_probs[t] = log_probs.cpu()
+        storage.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
+        storage.dones[t] = torch.as_tensor(info["episode_done"])
+        storage.chunk_success[t] = torch.as_tensor(info["chunk_success"])
+        storage.env_steps[t] = torch.as_tensor(info["chunk_env_steps"])
+        for e in np.flatnonzero(info["episode_done"]):
+            episodes.append(
+                {
+                    "success": bool(info["episode_success"][e]),
+                    "return": float(info["episode_return"][e]),
+                    "length": int(info["episode_length"][e]),
+                }
+            )
+        obs = adapter(raw)
+    for k in storage.next_obs:
+        storage.next_obs[k] = obs[k].cpu()
+    return episodes
+
+
+@torch.no_grad()
+def evaluate(
+    vec: gym.vector.VectorEnv,
+    policy,
+    adapter: ObservationAdapter,
+    postprocessor,
+    n_episodes: int,
+    seed: int,
+    timeout: float | None,
+) -> dict[str, float]:
+    """Deterministic DDIM (eta = --policy.ddim_eta, 0 by default; fixed noise per seed) with the inference
+    weights, as lerobot-eval runs the policy. One episode per env per round; seeds seed, seed+1, ..."""
+    cfg = policy.config
+    n_envs = vec.num_envs
+    shape = (cfg.horizon, cfg.action_feature.shape[0])
+    successes, returns = [], []
+    while len(successes) < n_episodes:
+        first = seed + len(successes)
+        raw, _ = vec_reset(vec, [first + i for i in range(n_envs)], timeout)
+        generator = torch.Generator().manual_seed(first)
+        active = np.ones(n_envs, dtype=bool)
+        while active.any():
+            policy.reset()
+            noise = torch.randn((n_envs, *shape), generator=generator).to(policy.config.device)
+            chunk = policy.predict_action_chunk(adapter(raw), noise=noise)
+            raw, _, _, _, info = vec_step(vec, postprocessor(chunk).cpu().numpy(), timeout)
+            for e in np.flatnonzero(active & info["episode_done"]):
+                successes.append(bool(info["episode_success"][e]))
+                returns.append(float(info["episode_return"][e]))
+                active[e] = False
+    successes, returns = successes[:n_episodes], returns[:n_episodes]
+    return {"eval_success_rate": float(np.mean(successes)), "eval_return": float(np.mean(returns))}

@@ -1,0 +1,127 @@
+"""`--env.type=sodp_toy_target`: a tiny env for testing the fine-tuner end to end in seconds.
+
+Reward = minus the distance of the action to a hidden target; a step succeeds when that distance is below
+`success_distance`. Observations are Gaussian noise (`agent_pos`), so only the action matters. `crash_at_step`
+makes a worker process die once (guarded by `crash_marker`), to test that crashed workers are restarted.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_sodp.constants import ACTION, OBS_STATE
+
+
+class ToyTargetEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        obs_dim: int = 39,
+        action_dim: int = 4,
+        target: float = 0.5,
+        success_distance: float = 0.5,
+        episode_length: int = 16,
+        crash_at_step: int | None = None,
+        crash_marker: str | None = None,
+    ):
+        self.observation_space = spaces.Dict(
+            {"agent_pos": spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)}
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
+        self.target = np.full(action_dim, target, dtype=np.float32)
+        self.success_distance = success_distance
+        self._max_episode_steps = episode_length
+        self.crash_at_step, self.crash_marker = crash_at_step, crash_marker
+        self._steps, self._total_steps = 0, 0
+        self._rng = np.random.default_rng(0)
+
+    def _obs(self) -> dict:
+        return {
+            "agent_pos": self._rng.normal(size=self.observation_space["agent_pos"].shape).astype(np.float32)
+        }
+
+    def state_vector(self) -> np.ndarray:
+        return self._obs()["agent_pos"]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._steps = 0
+        return self._obs(), {"is_success": False}
+
+    def step(self, action):
+        self._steps += 1
+        self._total_steps += 1
+        if self.crash_at_step is not None and self._total_steps == self.crash_at_step:
+            marker = Path(self.crash_marker) if self.crash_marker else None
+            if marker is not None and not marker.exists():
+                marker.write_text("crashed once\n")
+                os._exit(17)  # the worker process dies without a word, as a segfaulting simulator would
+        distance = float(np.linalg.norm(np.asarray(action, dtype=np.float32) - self.target))
+        success = distance < self.success_distance
+        truncated = self._steps >= self._max_episode_steps
+        return self._obs(), -distance, success, truncated, {"is_success": success}
+
+    def render(self) -> np.ndarray:
+        return np.zeros((8, 8, 3), dtype=np.uint8)
+
+
+def _make_toy(kwargs: dict) -> ToyTargetEnv:
+    return ToyTargetEnv(**kwargs)
+
+
+@EnvConfig.register_subclass("sodp_toy_target")
+@dataclass
+class ToyTargetEnvConfig(EnvConfig):
+    # Only one task; the name is a label.
+    task: str = "toy"
+    fps: int = 10
+    # Observation and action sizes (match the pre-trained checkpoint).
+    obs_dim: int = 39
+    action_dim: int = 4
+    # Every coordinate of the hidden target action (in env units).
+    target: float = 0.5
+    # A step succeeds (and the episode ends) when ||a - target|| is below this.
+    success_distance: float = 0.5
+    # Steps per episode.
+    episode_length: int = 16
+    # Kill the worker process at this env step, once (needs crash_marker); None = never.
+    crash_at_step: int | None = None
+    # File created by the first crash, so that the restarted worker does not crash again.
+    crash_marker: str | None = None
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+
+    def __post_init__(self) -> None:
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(self.obs_dim,)),
+        }
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "target": self.target,
+            "success_distance": self.success_distance,
+            "episode_length": self.episode_length,
+            "crash_at_step": self.crash_at_step,
+            "crash_marker": self.crash_marker,
+        }
+
+    def task_names(self) -> list[str]:
+        return [self.task]
+
+    def make_single_env(self, task: str | None = None) -> gym.Env:
+        return ToyTargetEnv(**self.gym_kwargs)
