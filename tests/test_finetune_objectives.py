@@ -1,6 +1,7 @@
 """The fine-tune objective on hand-made numbers and on a real (randomly initialised) SODP policy: no envs."""
 
 import copy
+import math
 
 import pytest
 import torch
@@ -161,3 +162,17 @@ def test_episode_segments_find_successful_episodes_only():
     success = torch.tensor([[False, False], [False, True], [False, False], [True, False]])
     segs = episode_segments(dones, success)
     assert segs == [(0, 0, 2, False, True), (0, 2, 4, True, True), (1, 0, 4, True, False)]
+
+
+def test_log_prob_scale_makes_the_ratio_per_dimension():
+    """reduction=mean: the ratio of a 32-dim chunk is exp(mean log-ratio), so the clip acts per dimension."""
+    old = torch.zeros(2, 3)
+    new = torch.full((2, 3), 3.2, requires_grad=True)  # summed log-ratio 3.2 over 32 dims = 0.1 per dim
+    adv = torch.tensor([1.0, -1.0])
+    _, summed = obj.ppo_loss(new, old, adv, clip_eps=0.2)
+    loss, mean = obj.ppo_loss(new, old, adv, clip_eps=0.2, log_prob_scale=1 / 32)
+    assert summed["ratio_mean"] == pytest.approx(math.exp(3.2), rel=1e-5)
+    assert mean["ratio_mean"] == pytest.approx(math.exp(0.1), rel=1e-5)
+    assert summed["clipfrac"] == 1.0 and mean["clipfrac"] == 0.0  # exp(0.1) = 1.105 is inside [0.8, 1.2]
+    loss.backward()
+    assert new.grad[0].lt(0).all() and new.grad[1].gt(0).all()  # unclipped: gradient follows the advantage

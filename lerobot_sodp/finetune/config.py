@@ -67,6 +67,9 @@ class FinetuneConfig:
     value_coef: float = 0.5
     # PPO clip range of the per-denoising-step ratio (DPPO clips tightly: each step's ratio is sharp).
     clip_eps: float = 0.01
+    # PPO ratio from the log-prob `mean` over the chunk's H x A dims (DPPO; clip_eps is then per dimension)
+    # or their `sum` (the exact chain probability; the ratio is H x A times sharper in log space).
+    logprob_reduction: str = "mean"
     # Per-denoising-step std floor of the sampler during fine-tuning (overrides --policy.chain_min_std).
     min_std: float = 0.1
     # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
@@ -114,6 +117,10 @@ class FinetuneConfig:
             raise ValueError(f"--finetune.objective must be one of {OBJECTIVES}, got '{self.objective}'.")
         if self.advantage not in ADVANTAGES:
             raise ValueError(f"--finetune.advantage must be one of {ADVANTAGES}, got '{self.advantage}'.")
+        if self.logprob_reduction not in ("mean", "sum"):
+            raise ValueError(
+                f"--finetune.logprob_reduction must be 'mean' or 'sum', got '{self.logprob_reduction}'."
+            )
         if self.reg not in REGULARISERS:
             raise ValueError(f"--finetune.reg must be one of {REGULARISERS}, got '{self.reg}'.")
         if self.objective == "bc_only":

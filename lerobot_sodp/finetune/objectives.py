@@ -15,15 +15,21 @@ from lerobot_sodp import diffusion
 
 
 def ppo_loss(
-    new_log_probs: Tensor, old_log_probs: Tensor, advantages: Tensor, clip_eps: float
+    new_log_probs: Tensor,
+    old_log_probs: Tensor,
+    advantages: Tensor,
+    clip_eps: float,
+    log_prob_scale: float = 1.0,
 ) -> tuple[Tensor, dict]:
     """Clipped surrogate E_t mean_k max(-A_t rho_k, -A_t clip(rho_k, 1-eps, 1+eps)).
 
     new/old_log_probs: (B, K') per fine-tuned denoising step; advantages: (B,), shared by all steps of a
     chunk.
     Averaging over k (instead of the paper's sum) keeps the learning rate independent of K'.
+    `log_prob_scale` multiplies the log-ratio: 1 / (H * A) makes it the per-dimension mean log-ratio of the
+    chunk (DPPO's choice), so that `clip_eps` bounds a per-dimension ratio rather than one over H * A dims.
     """
-    log_ratio = new_log_probs - old_log_probs
+    log_ratio = (new_log_probs - old_log_probs) * log_prob_scale
     ratio = log_ratio.exp()
     adv = advantages.unsqueeze(1)
     surrogate = torch.maximum(-adv * ratio, -adv * ratio.clamp(1.0 - clip_eps, 1.0 + clip_eps))

@@ -94,6 +94,8 @@ class Finetuner:
         self.obs_keys = self.policy.observation_keys
         self.obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in self.obs_keys}
         self.chain_shape = (pcfg.num_inference_steps + 1, pcfg.horizon, pcfg.action_feature.shape[0])
+        chunk_dims = pcfg.horizon * pcfg.action_feature.shape[0]
+        self.log_prob_scale = 1.0 / chunk_dims if ft.logprob_reduction == "mean" else 1.0
         self.adapter = ObservationAdapter(self.preprocessor, self.obs_keys)
 
         # ---- Critic (gae), optimizer, target buffer, pre-training data (reg=pretrain)
@@ -344,6 +346,7 @@ class Finetuner:
                         old_log_probs[idx].to(self.device),
                         adv[idx].to(self.device),
                         ft.clip_eps,
+                        log_prob_scale=self.log_prob_scale,
                     )
                     for key, value in stats.items():
                         logs.setdefault(key, []).append(value)
