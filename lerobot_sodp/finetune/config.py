@@ -79,7 +79,7 @@ class FinetuneConfig:
     # Rollout samples (chunks) per gradient step.
     minibatch_size: int = 256
     # Adam learning rate of the planner.
-    lr: float = 1e-5
+    lr: float = 1e-4
     # Gradient-norm clip (planner and critic together).
     max_grad_norm: float = 1.0
     # Stop an iteration's epochs early when approx-KL exceeds this (None = never).
