@@ -91,6 +91,20 @@ def test_create_envs_gives_one_group_per_task():
             group[0].close()
 
 
+def test_async_groups_start_their_workers_only_when_used():
+    """`--env.task=mt50` must not start 50 x n_envs worker processes up front."""
+    envs = MetaworldStateEnvConfig(task="mt10", episode_length=5).create_envs(n_envs=2, use_async_envs=True)
+    try:
+        assert len(envs) == 10
+        assert all(group[0]._env is None for group in envs.values())  # nothing started yet
+        obs, _ = envs["reach-v3"][0].reset(seed=[0, 1])
+        assert obs["agent_pos"].shape == (2, 39)
+        assert [name for name, g in envs.items() if g[0]._env is not None] == ["reach-v3"]
+    finally:
+        for group in envs.values():
+            group[0].close()
+
+
 def test_plugin_registers_env_and_policy_for_lerobot():
     from lerobot.configs import PreTrainedConfig
     from lerobot.envs.configs import EnvConfig

@@ -144,9 +144,6 @@ class AdroitEnvConfig(EnvConfig):
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task_name: {0: VectorEnv}}, as lerobot-eval expects."""
-        from lerobot_sodp.envs.vector import make_vector_env
+        from lerobot_sodp.envs.vector import make_eval_envs
 
-        return {
-            name: {0: make_vector_env(lambda name=name: self.make_single_env(name), n_envs, use_async_envs)}
-            for name in self.task_names()
-        }
+        return make_eval_envs(self, n_envs, use_async_envs)

@@ -15,3 +15,24 @@ def make_vector_env(make_one: Callable[[], gym.Env], n_envs: int, use_async: boo
     if use_async and n_envs > 1:
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def make_eval_envs(env_cfg, n_envs: int, use_async: bool) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    """{task_name: {0: VectorEnv}}, one group per task, as lerobot-eval expects for multi-task suites.
+
+    Async groups start their worker processes only when first used (LeRobot's own lazy vector env, which
+    lerobot-eval closes after each task): eagerly, `--env.task=mt50` would start 50 x n_envs workers at once.
+    """
+    from lerobot.envs.utils import _LazyAsyncVectorEnv
+
+    out = {}
+    for name in env_cfg.task_names():
+
+        def make_one(name: str = name) -> gym.Env:
+            return env_cfg.make_single_env(name)
+
+        if use_async and n_envs > 1:
+            out[name] = {0: _LazyAsyncVectorEnv([make_one] * n_envs)}
+        else:
+            out[name] = {0: make_vector_env(make_one, n_envs, use_async=False)}
+    return out
