@@ -26,6 +26,16 @@ def test_observation_action_and_limits(env):
     np.testing.assert_array_equal(env.state_vector(), obs["agent_pos"])
     frame = env.render()
     assert frame.shape == (224, 224, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    assert env.sim.model.vis.quality.shadowsize == 0  # cheap video frames by default
+
+
+def test_render_shadows_option_keeps_metaworlds_shadow_map():
+    e = MetaworldStateEnvConfig(task="reach-v3", render_shadows=True, render_size=32).make_single_env()
+    e.reset(seed=0)
+    try:
+        assert e.sim.model.vis.quality.shadowsize > 0 and e.render().shape == (32, 32, 3)
+    finally:
+        e.close()
 
 
 def test_seed_fixes_the_episode(env):

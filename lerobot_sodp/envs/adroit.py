@@ -193,7 +193,17 @@ class AdroitPointCloudEnv(gym.Env):
         if self._video is None:
             import mujoco
 
-            self._video = mujoco.Renderer(self._env.model, height=self.render_size, width=self.render_size)
+            # No shadow map and no multisampling for video frames: through software GL they cost ~10x the
+            # frame (64 -> 5 ms). The renderer reads these at creation only, so the model is restored after.
+            quality = self._env.model.vis.quality
+            saved = (quality.shadowsize, quality.offsamples)
+            quality.shadowsize, quality.offsamples = 0, 0
+            try:
+                self._video = mujoco.Renderer(
+                    self._env.model, height=self.render_size, width=self.render_size
+                )
+            finally:
+                quality.shadowsize, quality.offsamples = saved
         self._video.update_scene(self._env.data, camera=self.render_camera)
         return self._video.render().copy()
 

@@ -84,6 +84,8 @@ class MetaworldStateEnvConfig(EnvConfig):
     # Camera and size of `render()` frames (used for lerobot-eval's videos only; the policy sees state).
     camera_name: str = "corner2"
     render_size: int = 224
+    # Shadows and multisampling in render() frames (~8x slower through CPU rendering, Mesa); off by default.
+    render_shadows: bool = False
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(METAWORLD_ACTION_DIM,)),
@@ -106,6 +108,7 @@ class MetaworldStateEnvConfig(EnvConfig):
             "terminate_on_success": self.terminate_on_success,
             "camera_name": self.camera_name,
             "render_size": self.render_size,
+            "render_shadows": self.render_shadows,
         }
 
     def task_names(self) -> list[str]:

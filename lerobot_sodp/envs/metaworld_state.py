@@ -35,6 +35,7 @@ class MetaworldStateEnv(gym.Env):
         camera_name: str = "corner2",
         render_size: int = 224,
         render_mode: str = "rgb_array",
+        render_shadows: bool = False,
     ):
         super().__init__()
         if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
@@ -46,6 +47,7 @@ class MetaworldStateEnv(gym.Env):
         self.render_mode = render_mode
         self.camera_name = camera_name
         self.render_size = render_size
+        self.render_shadows = render_shadows
         self.terminate_on_success = terminate_on_success
         self._max_episode_steps = episode_length
         self.observation_space = spaces.Dict(
@@ -71,6 +73,11 @@ class MetaworldStateEnv(gym.Env):
             width=self.render_size,
             height=self.render_size,
         )
+        if not self.render_shadows:
+            # Through software GL (Mesa on a CPU) the 4096^2 shadow map and 4x multisampling cost ~150 ms a
+            # frame whatever the frame size; without them a frame costs ~20 ms. Frames are for videos only.
+            self._env.model.vis.quality.shadowsize = 0
+            self._env.model.vis.quality.offsamples = 0
 
     @property
     def sim(self):
