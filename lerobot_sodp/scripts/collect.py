@@ -23,6 +23,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
+from lerobot_sodp.data.output import DatasetOutputConfig
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
 logger = logging.getLogger("lerobot_sodp.collect")
@@ -49,7 +50,7 @@ class SACConfig:
 
 
 @dataclass
-class CollectConfig:
+class CollectConfig(DatasetOutputConfig):
     # Env to collect in (--env.type=metaworld_state, the default, or adroit); --env.task: a task, a comma
     # list, mt10 or mt50.
     env: EnvConfig = field(default_factory=MetaworldStateEnvConfig)
@@ -73,16 +74,6 @@ class CollectConfig:
     output_dir: Path = Path("outputs/sac_buffers")
     # Dataset id for the LeRobotDataset written by scripted/random/policy.
     repo_id: str = "local/sodp_collected"
-    # Dataset folder; unset = $HF_LEROBOT_HOME/<repo_id>. Never overwritten unless --overwrite=true.
-    root: Path | None = None
-    # Replace existing outputs.
-    overwrite: bool = False
-    # Push the dataset to the Hub as --repo_id (LeRobot's push_to_hub, with the v3.0 tag).
-    push_to_hub: bool = False
-    # With --push_to_hub: make the Hub repo private.
-    private: bool = False
-    # Show progress bars.
-    progress: bool = True
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -107,13 +98,6 @@ class CollectConfig:
     def __get_path_fields__(cls) -> list[str]:
         """Lets the parser load the policy config from `--policy.path`."""
         return ["policy"]
-
-    def output_root(self) -> Path:
-        if self.root is not None:
-            return Path(self.root)
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        return Path(HF_LEROBOT_HOME) / self.repo_id
 
 
 def collect_sac(cfg: CollectConfig) -> list[Path]:

@@ -21,6 +21,7 @@ from pathlib import Path
 import draccus
 
 from lerobot_sodp.data.formats import READERS, Source, get_reader
+from lerobot_sodp.data.output import DatasetOutputConfig
 from lerobot_sodp.data.select import parse_selection, select_episodes
 from lerobot_sodp.data.validate import SourceError
 from lerobot_sodp.data.writer import Episode, describe, write_dataset
@@ -29,7 +30,7 @@ logger = logging.getLogger("lerobot_sodp.convert")
 
 
 @dataclass
-class ConvertConfig:
+class ConvertConfig(DatasetOutputConfig):
     # Source layout: mtdiff (DIR/<task>/<i>.npz), flat (<task>.npz buffers), sb3 (SB3 replay-buffer pickle),
     # dp3_zarr (DP3 point-cloud zarr). New formats register in lerobot_sodp/data/formats.py.
     format: str = "mtdiff"
@@ -55,18 +56,6 @@ class ConvertConfig:
     trust_pickle: bool = False
     # Frames per second written to the dataset; unset = the format's own rate (Meta-World 80, Adroit 100).
     fps: int | None = None
-    # Dataset id (LeRobot repo_id, e.g. local/mt10_sub_optimal or user/name for the Hub).
-    repo_id: str = "local/sodp_dataset"
-    # Output folder; unset = $HF_LEROBOT_HOME/<repo_id>. Never overwritten unless --overwrite=true.
-    root: Path | None = None
-    # Replace an existing --root.
-    overwrite: bool = False
-    # Push the dataset to the Hugging Face Hub as --repo_id with LeRobot's push_to_hub (adds the v3.0 tag).
-    push_to_hub: bool = False
-    # With --push_to_hub: create the Hub repo private.
-    private: bool = False
-    # Show progress bars.
-    progress: bool = True
 
     def __post_init__(self) -> None:
         if self.format not in READERS:
@@ -76,13 +65,6 @@ class ConvertConfig:
         if self.point_dim not in (3, 6):
             raise ValueError(f"--point_dim must be 3 (xyz) or 6 (xyz+rgb), got {self.point_dim}")
         parse_selection(self.select)  # fail on a bad --select before reading anything
-
-    def output_root(self) -> Path:
-        if self.root is not None:
-            return Path(self.root)
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        return Path(HF_LEROBOT_HOME) / self.repo_id
 
 
 def selected_episodes(source: Source, select: str) -> tuple[list[list[int]], dict]:
