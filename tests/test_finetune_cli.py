@@ -188,7 +188,8 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     state = out / "checkpoints" / "last" / "training_state"
     assert (state / "finetune_state_rank0.pt").is_file() and (state / "finetune_state_rank1.pt").is_file()
-    rows = read_metrics(out / "metrics.csv")
+    pretrained_row, *rows = read_metrics(out / "metrics.csv")
+    assert pretrained_row["phase"] == "pretrained" and pretrained_row["eval_success_rate"] != ""
     # 2 processes x 2 envs x one 8-step episode per seeding iteration
     assert (
         rows[0]["phase"] == "seed" and int(rows[0]["episodes"]) == 4 and int(rows[0]["seed_env_steps"]) == 32

@@ -263,3 +263,20 @@ def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
     finally:
         trainer.close()
     assert os.path.exists(marker)
+
+
+def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path):
+    """With evaluation on, row 0 of metrics.csv is the pre-trained planner's evaluation at 0 env steps."""
+    cfg = make_cfg(
+        pretrained, tmp_path / "run", reg="none", total_env_steps=64, eval_freq=0, n_eval_episodes=2
+    )
+    trainer = Finetuner(cfg)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    rows = read_metrics(tmp_path / "run" / "metrics.csv")
+    first, last = rows[0], rows[-1]
+    assert (first["phase"], first["iteration"], first["env_steps"]) == ("pretrained", "0", "0")
+    assert 0.0 <= float(first["eval_success_rate"]) <= 1.0 and first["eval_return"] != ""
+    assert last["phase"] == "train" and last["eval_success_rate"] != ""  # and the final evaluation

@@ -495,6 +495,12 @@ class Finetuner:
         last_saved_iteration = self.iteration if self.cfg.resume else -1
         path = ckpt.last_checkpoint_dir(self.output_dir).resolve() if self.cfg.resume else None
         saved = self.cfg.resume
+        if not self.cfg.resume and ft.eval_freq >= 0:
+            # The pre-trained planner's success: the learning curve's starting point (iteration 0).
+            if self.is_main:
+                row0 = {"phase": "pretrained", "iteration": 0, "env_steps": 0, **self.evaluate()}
+                self.metrics.append(row0)
+            self.acc.wait_for_everyone()
         try:
             while self.env_steps < ft.total_env_steps:
                 try:
