@@ -66,7 +66,7 @@ def test_short_metaworld_finetune_then_lerobot_eval(pretrained, tmp_path):
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     rows = _check_run(out)
-    assert [r["phase"] for r in rows][0] == "seed" and rows[-1]["phase"] == "train"
+    assert [r["phase"] for r in rows][:2] == ["pretrained", "seed"] and rows[-1]["phase"] == "train"
     assert int(rows[-1]["env_steps"]) >= 150
     info = _eval(
         out / "checkpoints" / "last" / "pretrained_model", tmp_path / "eval", "--env.episode_length=40"

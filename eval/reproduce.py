@@ -1,0 +1,111 @@
+"""Reproduce SODP's claims at CPU scale with our own CLIs (issue 6).
+
+    python eval/reproduce.py --preset=cpu-small [--tables=main,forgetting,quality,lambda,transfer] [--dry_run]
+
+One command, six stages, each a subprocess of a real CLI:
+1. `lerobot-sodp-collect --behavior=sac` per task (SAC's whole replay buffer is kept);
+2. `lerobot-sodp-convert --format=flat`: the first 50% (sub-optimal) multi-task and single-task sets, the
+   last 50% (near-optimal), and the first 10/20% for the data-quality table;
+3. `lerobot-train` of the multi-task planner and of a single-task planner per fine-tune task;
+4. `lerobot-sodp-finetune` per task x variant (reg=bc (SODP), none, kl, pretrain, objective=bc_only) x seed,
+   and SAC from scratch with the same env-step budget;
+5. `lerobot-eval` of every checkpoint (the SAC models through `eval/reproduce_lib/sac_eval.py`);
+6. `eval/results/<preset>/report.md` with the tables, the learning curves and whether the paper's orderings
+   hold, plus `results.json` and each run's `metrics.csv` under `metrics/`.
+
+Steps run as their inputs are ready, at most the preset's `parallel` cores at once (one per fine-tune, SAC or
+evaluation run; lerobot-train takes `train_slots`). Each step's folder `work/steps/<name>/` gets `done.json`
+last; a rerun skips finished steps and redoes unfinished ones, so an interrupted run continues where it
+stopped. Work files (buffers, datasets, checkpoints, logs) go to `eval/results/<preset>/work/`, git-ignored.
+Presets and their budgets: `eval/reproduce_lib/presets.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from reproduce_lib.plan import TABLES, Plan, build_plan  # noqa: E402
+from reproduce_lib.presets import PRESETS, Preset  # noqa: E402
+from reproduce_lib.report import Verdict, compare, ordering_verdicts, write_report  # noqa: E402
+from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+__all__ = [
+    "PRESETS",
+    "TABLES",
+    "Plan",
+    "Preset",
+    "Step",
+    "Verdict",
+    "build_plan",
+    "compare",
+    "main",
+    "ordering_verdicts",
+    "read_done",
+    "run_steps",
+    "step_dir",
+    "write_report",
+]
+
+
+def parse_tables(spec: str) -> tuple[str, ...]:
+    """'main' is always included; the order of TABLES is kept."""
+    wanted = {t.strip() for t in spec.split(",") if t.strip()} | {"main"}
+    unknown = sorted(wanted - set(TABLES))
+    if unknown:
+        raise SystemExit(f"reproduce.py: --tables: unknown {unknown}; choose from {','.join(TABLES)}")
+    return tuple(t for t in TABLES if t in wanted)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    ap.add_argument("--tables", default="main", help=f"comma list of {','.join(TABLES)} (main always)")
+    ap.add_argument(
+        "--dry_run", action="store_true", help="print every step's command and cache state; run nothing"
+    )
+    ap.add_argument("--results_dir", type=Path, help="default: eval/results/<preset>")
+    ap.add_argument("--parallel", type=int, help="cores to use at once (default: the preset's)")
+    ap.add_argument("--report_only", action="store_true", help="rewrite the report from the finished steps")
+    args = ap.parse_args(argv)
+    preset = PRESETS[args.preset]
+    tables = parse_tables(args.tables)
+    results = args.results_dir or REPO_ROOT / "eval" / "results" / preset.name
+    work = results / "work"
+    plan = build_plan(preset, tables, work)
+    steps = list(plan.steps.values())
+    slots = args.parallel or preset.parallel
+    print(f"preset {preset.name}: {len(steps)} steps, tables {','.join(tables)}, {slots} cores, work {work}")
+    if args.dry_run:
+        status = run_steps(steps, work, slots, dry_run=True)
+        todo = sum(1 for s in status.values() if s == "dry_run")
+        print(f"{todo} of {len(steps)} steps would run ({len(steps) - todo} cached)")
+        return 0
+    start = time.time()
+    last_run = work / "last_run.json"  # the wall time of the last full invocation, for --report_only
+    if args.report_only:
+        status = {s.name: ("cached" if read_done(work, s.name) else "missing") for s in steps}
+        elapsed = json.loads(last_run.read_text())["elapsed_s"] if last_run.exists() else 0.0
+    else:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        status = run_steps(steps, work, slots, cwd=REPO_ROOT)
+        elapsed = time.time() - start
+        last_run.write_text(json.dumps({"elapsed_s": round(elapsed, 1), "tables": list(tables)}) + "\n")
+    report = write_report(plan, results, status, elapsed)
+    bad = sorted(n for n, s in status.items() if s in ("failed", "skipped", "missing"))
+    print(f"\nreport: {report} ({(time.time() - start) / 60:.1f} min)")
+    if bad:
+        print(f"{len(bad)} step(s) did not finish: {', '.join(bad)}")
+    print(report.read_text())
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

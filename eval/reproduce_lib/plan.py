@@ -1,0 +1,326 @@
+"""The step graph of one reproduction: which CLI runs with which flags, and what depends on what.
+
+Step names are derived from the values that change their output (task, steps, seed, data selection, variant),
+so a step shared by two tables (the lambda = 1 run is the main table's `bc` run; the SAC baseline with the
+data run's seed and budget is the data run) is one cached step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from reproduce_lib.presets import VARIANTS, Preset
+from reproduce_lib.steps import Step, step_dir
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+TABLES = ("main", "transfer", "forgetting", "quality", "lambda")
+MAIN_SELECT = "first:0.5"
+NEAR_OPTIMAL = "last:0.5"
+
+
+def _sel(select: str) -> str:
+    return select.replace(":", "")
+
+
+def _lam(x: float) -> str:
+    return f"{x:g}"
+
+
+@dataclass
+class Planner:
+    """A pre-trained checkpoint: its lerobot-train step and the dataset it learned from."""
+
+    label: str
+    step: str
+    ckpt: Path
+    data_step: str
+    data_root: Path
+    repo_id: str
+    tasks: tuple[str, ...]
+    select: str
+    steps: int
+
+
+@dataclass
+class Plan:
+    preset: Preset
+    tables: tuple[str, ...]
+    work: Path
+    steps: dict[str, Step] = field(default_factory=dict)
+    planners: dict[str, Planner] = field(default_factory=dict)
+
+    # ---- generic helpers
+    def add(self, step: Step) -> str:
+        if step.name not in self.steps:
+            self.steps[step.name] = step
+        return step.name
+
+    def out(self, name: str) -> Path:
+        return step_dir(self.work, name) / "out"
+
+    def env(self) -> dict[str, str]:
+        env = {
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "WANDB_MODE": "disabled",
+            "HF_HUB_OFFLINE": "1",
+            "HF_DATASETS_OFFLINE": "1",
+            "TOKENIZERS_PARALLELISM": "false",
+        }
+        if self.preset.omp_threads is not None:
+            env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(self.preset.omp_threads)
+        return env
+
+    def find(self, **meta) -> list[Step]:
+        """Steps whose meta has all the given items."""
+        return [s for s in self.steps.values() if all(s.meta.get(k) == v for k, v in meta.items())]
+
+    # ---- (1) SAC
+    def sac(self, task: str, steps: int, seed: int) -> str:
+        name = f"sac_{task}_n{steps}_seed{seed}"
+        cmd = [
+            str(BIN / "lerobot-sodp-collect"),
+            "--behavior=sac",
+            f"--sac.steps={steps}",
+            "--env.type=metaworld_state",
+            f"--env.task={task}",
+            f"--seed={seed}",
+            f"--output_dir={self.out(name)}",
+            "--progress=false",
+        ]
+        return self.add(
+            Step(name, cmd, env=self.env(), meta={"kind": "sac", "task": task, "steps": steps, "seed": seed})
+        )
+
+    def sac_buffer(self, task: str) -> Path:
+        return self.out(f"sac_{task}_n{self.preset.sac_steps}_seed{self.preset.collect_seed}") / f"{task}.npz"
+
+    # ---- (2) conversion
+    def dataset(self, tasks: tuple[str, ...], select: str) -> tuple[str, Path, str]:
+        label = ("multi" if len(tasks) > 1 else f"single-{tasks[0]}") + f"_{_sel(select)}"
+        name = f"data_{label}"
+        sacs = tuple(self.sac(t, self.preset.sac_steps, self.preset.collect_seed) for t in tasks)
+        buffers = [self.sac_buffer(t) for t in tasks]
+
+        def link_inputs(folder: Path, buffers=buffers) -> None:
+            """The converter reads a folder of <task>.npz: link this dataset's buffers into one."""
+            (folder / "input").mkdir()
+            for buf in buffers:
+                (folder / "input" / buf.name).symlink_to(buf)
+
+        repo_id = f"local/{label}"
+        cmd = [
+            str(BIN / "lerobot-sodp-convert"),
+            "--format=flat",
+            f"--input={step_dir(self.work, name) / 'input'}",
+            f"--tasks={','.join(tasks)}",
+            f"--select={select}",
+            f"--repo_id={repo_id}",
+            f"--root={self.out(name)}",
+            "--progress=false",
+        ]
+        meta = {"kind": "data", "tasks": tasks, "select": select}
+        self.add(Step(name, cmd, deps=sacs, env=self.env(), prepare=link_inputs, meta=meta))
+        return name, self.out(name), repo_id
+
+    # ---- (3) pre-training
+    def planner(self, tasks: tuple[str, ...], select: str, steps: int) -> Planner:
+        data_step, root, repo_id = self.dataset(tasks, select)
+        label = ("multi" if len(tasks) > 1 else f"single-{tasks[0]}") + (
+            "" if select == MAIN_SELECT else f"-{_sel(select)}"
+        )
+        if label in self.planners:
+            return self.planners[label]
+        name = f"pretrain_{data_step.removeprefix('data_')}_s{steps}"
+        p = self.preset
+        cmd = [
+            str(BIN / "lerobot-train"),
+            f"--config_path={REPO_ROOT / p.config_path}",
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            f"--policy.device={p.device}",
+            f"--steps={steps}",
+            f"--batch_size={p.batch_size}",
+            f"--num_workers={p.num_workers}",
+            f"--save_freq={steps}",
+            f"--log_freq={max(steps // 10, 1)}",
+            f"--output_dir={self.out(name)}",
+            *p.extra_train_args,
+        ]
+        meta = {"kind": "pretrain", "label": label, "steps": steps}
+        self.add(Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta))
+        ckpt = self.out(name) / "checkpoints" / "last" / "pretrained_model"
+        planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps)
+        self.planners[label] = planner
+        return planner
+
+    # ---- (4) fine-tuning
+    def finetune(self, planner: Planner, task: str, variant: str, seed: int) -> str:
+        """variant: a VARIANTS key, or bc_lam<x> (reg=bc with bc_weight x)."""
+        p = self.preset
+        if variant.startswith("bc_lam"):
+            reg, objective, weight = "bc", "ppo", float(variant.removeprefix("bc_lam"))
+            if weight == 1.0:
+                variant = "bc"  # the main table's run
+        else:
+            (reg, objective), weight = VARIANTS[variant], 1.0
+        name = f"ft_{task}_{planner.label}_{variant}_seed{seed}"
+        flags = [f"--finetune.reg={reg}"]
+        if objective != "ppo":
+            flags.append(f"--finetune.objective={objective}")
+        if weight != 1.0:
+            flags.append(f"--finetune.bc_weight={_lam(weight)}")
+        if reg == "pretrain":
+            flags += [
+                f"--finetune.pretrain_dataset.root={planner.data_root}",
+                f"--finetune.pretrain_dataset.repo_id={planner.repo_id}",
+            ]
+        if p.ft_n_init_episodes is not None:
+            flags.append(f"--finetune.n_init_episodes={p.ft_n_init_episodes}")
+        cmd = [
+            str(BIN / "lerobot-sodp-finetune"),
+            f"--policy.path={planner.ckpt}",
+            "--env.type=metaworld_state",
+            f"--env.task={task}",
+            f"--finetune.n_envs={p.n_envs}",
+            f"--finetune.total_env_steps={p.ft_total_env_steps_flag}",
+            *flags,
+            f"--finetune.n_eval_episodes={p.ft_eval_episodes}",
+            f"--finetune.eval_freq={p.ft_eval_freq}",
+            f"--finetune.torch_threads={p.torch_threads}",
+            f"--policy.device={p.device}",
+            f"--seed={seed}",
+            f"--output_dir={self.out(name)}",
+            *p.extra_finetune_args,
+        ]
+        deps = (planner.step, planner.data_step) if reg == "pretrain" else (planner.step,)
+        meta = {
+            "kind": "finetune",
+            "task": task,
+            "planner": planner.label,
+            "variant": variant,
+            "bc_weight": weight,
+            "seed": seed,
+        }
+        return self.add(Step(name, cmd, deps=deps, env=self.env(), meta=meta))
+
+    def ft_ckpt(self, name: str) -> Path:
+        return self.out(name) / "checkpoints" / "last" / "pretrained_model"
+
+    # ---- (5) evaluation
+    def evaluate(self, model_step: str, ckpt: Path, tasks: tuple[str, ...], label: str) -> str:
+        """lerobot-eval of one checkpoint on one or more tasks (one task group each in eval_info.json)."""
+        p = self.preset
+        name = f"eval_{model_step}__{label}"
+        cmd = [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--env.type=metaworld_state",
+            f"--env.task={','.join(tasks)}",
+            f"--eval.n_episodes={p.eval_episodes}",
+            f"--eval.batch_size={p.eval_episodes}",
+            "--eval.use_async_envs=false",
+            "--env.render_size=64",
+            f"--policy.device={p.device}",
+            f"--seed={p.eval_seed}",
+            f"--output_dir={self.out(name)}",
+        ]
+        meta = {"kind": "eval", "model": model_step, "tasks": tasks}
+        return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta))
+
+    def evaluate_sac(self, sac_step: str, task: str) -> str:
+        p = self.preset
+        name = f"eval_{sac_step}"
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve().parent / "sac_eval.py"),
+            f"--model={self.out(sac_step) / f'{task}_sac.zip'}",
+            f"--task={task}",
+            f"--n_episodes={p.eval_episodes}",
+            f"--seed={p.eval_seed}",
+            f"--output={self.out(name) / 'eval_info.json'}",
+        ]
+        meta = {"kind": "eval", "model": sac_step, "tasks": (task,)}
+        return self.add(Step(name, cmd, deps=(sac_step,), env=self.env(), meta=meta))
+
+    def success(self, model_step: str, task: str) -> float | None:
+        """pc_success of `model_step` on `task` from the first finished evaluation that covers it."""
+        for s in self.find(kind="eval", model=model_step):
+            if task not in s.meta["tasks"]:
+                continue
+            info = self.out(s.name) / "eval_info.json"
+            if (step_dir(self.work, s.name) / "done.json").exists() and info.exists():
+                group = json.loads(info.read_text())["per_group"].get(task)
+                if group is not None:
+                    return float(group["pc_success"])
+        return None
+
+
+def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
+    """All steps of the requested tables, in priority order (data, pre-training, fine-tuning, evaluation)."""
+    unknown = [t for t in tables if t not in TABLES]
+    if unknown:
+        raise ValueError(f"--tables: unknown {unknown}; choose from {','.join(TABLES)}")
+    plan = Plan(preset, tables, Path(work))
+    p = preset
+    all_tasks = tuple(p.pretrain_tasks)
+
+    # (1)+(2) data: the multi-task halves, single-task first halves (quality sets when asked)
+    for t in all_tasks:
+        plan.sac(t, p.sac_steps, p.collect_seed)
+    plan.dataset(all_tasks, MAIN_SELECT)
+    plan.dataset(all_tasks, NEAR_OPTIMAL)
+    for t in p.finetune_tasks:
+        plan.dataset((t,), MAIN_SELECT)
+    # (3) pre-training: multi-task first (the critical path), then single-task
+    multi = plan.planner(all_tasks, MAIN_SELECT, p.pretrain_steps)
+    singles = {t: plan.planner((t,), MAIN_SELECT, p.single_task_steps) for t in p.finetune_tasks}
+    plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
+
+    # (4) fine-tuning, main table first; the extra tables' planners and runs after it
+    main_runs = []
+    for seed in p.seeds:
+        for task in p.finetune_tasks:
+            for variant in p.variants:
+                main_runs.append(plan.finetune(multi, task, variant, seed))
+    for t, single in singles.items():
+        plan.evaluate(single.step, single.ckpt, (t,), t)
+    quality = {}
+    if "quality" in tables:
+        for sel in (*p.quality_selections, NEAR_OPTIMAL):
+            quality[sel] = plan.planner(all_tasks, sel, p.pretrain_steps)
+            plan.evaluate(quality[sel].step, quality[sel].ckpt, tuple(p.finetune_tasks), "ft")
+    if "lambda" in tables:
+        for seed in p.seeds:
+            for lam in p.lambdas:
+                plan.finetune(multi, p.lambda_on, f"bc_lam{_lam(lam)}", seed)
+    if "quality" in tables:
+        for seed in p.seeds:
+            for planner in quality.values():
+                for task in p.finetune_tasks:
+                    plan.finetune(planner, task, "bc", seed)
+    if "transfer" in tables:
+        source = singles[p.finetune_tasks[0]]
+        for planner in (multi, source):
+            plan.evaluate(planner.step, planner.ckpt, tuple(p.transfer_tasks), "transfer")
+            for seed in p.seeds:
+                for task in p.transfer_tasks:
+                    plan.finetune(planner, task, "bc", seed)
+    # SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)
+    for seed in p.seeds:
+        for task in p.finetune_tasks:
+            plan.evaluate_sac(plan.sac(task, p.ft_env_steps, seed), task)
+
+    # (5) evaluation of every fine-tuned checkpoint on its task (and on the others for forgetting)
+    for s in plan.find(kind="finetune"):
+        plan.evaluate(s.name, plan.ft_ckpt(s.name), (s.meta["task"],), s.meta["task"])
+    if "forgetting" in tables:
+        for name in main_runs:
+            others = tuple(t for t in all_tasks if t != plan.steps[name].meta["task"])
+            if others:
+                plan.evaluate(name, plan.ft_ckpt(name), others, "others")
+    return plan

@@ -1,0 +1,218 @@
+"""Budgets of `eval/reproduce.py`: one frozen dataclass per preset, selected with `--preset=NAME`.
+
+A preset fixes everything that changes the numbers (tasks, data, steps, seeds, episodes), so a report is
+reproducible from its preset name alone; the step cache keys (folder names) are derived from these values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# MT10 as in lerobot_sodp.envs.metaworld_config.MT10_TASKS (repeated here: that module pulls in MuJoCo)
+MT10 = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+EPISODE_LENGTH = 500  # Meta-World's episode limit: one fine-tune iteration is n_envs * 500 env steps
+
+# Fine-tune variants of the main table: name -> (reg, objective). Lambda variants are `bc_lam<x>`.
+VARIANTS: dict[str, tuple[str, str]] = {
+    "bc": ("bc", "ppo"),  # SODP
+    "none": ("none", "ppo"),  # PPO only (DPPO)
+    "kl": ("kl", "ppo"),  # KL to the frozen pre-trained planner
+    "pretrain": ("pretrain", "ppo"),  # keep the pre-training loss on the pre-training data
+    "bc_only": ("bc", "bc_only"),  # BC on the target buffer, no PPO term
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Every budget of one reproduction run."""
+
+    name: str
+    # Tasks of the multi-task pre-training set (SAC is trained on each to make its data).
+    pretrain_tasks: tuple[str, ...]
+    # Tasks fine-tuned on (each must be in pretrain_tasks).
+    finetune_tasks: tuple[str, ...]
+    # SAC environment steps per task for the data (the whole replay buffer is converted in halves).
+    sac_steps: int
+    # lerobot-train steps of the multi-task planner (and of the data-quality planners).
+    pretrain_steps: int
+    # lerobot-train steps of each single-task planner.
+    single_task_steps: int
+    # Fine-tune iterations per run; one iteration = n_envs * 500 env steps (see ft_env_steps).
+    ft_iterations: int
+    # Seeds of every fine-tune run and of the SAC-from-scratch baseline.
+    seeds: tuple[int, ...] = (0, 1)
+    # Fine-tune variants of the main table (keys of VARIANTS).
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    # Seed of the SAC runs that make the data (a baseline run with the same seed and budget is the same run).
+    collect_seed: int = 0
+    # lerobot-train preset, batch size and data-loading workers.
+    config_path: str = "policies/sodp_metaworld_state.json"
+    batch_size: int = 64
+    num_workers: int = 2
+    # Parallel training envs per fine-tune run.
+    n_envs: int = 8
+    # Deterministic evaluation inside fine-tuning: episodes, and every how many iterations (learning curves).
+    ft_eval_episodes: int = 10
+    ft_eval_freq: int = 2
+    # Rollouts of the pre-trained planner that seed the target buffer (None = the fine-tuner's default, 10).
+    ft_n_init_episodes: int | None = None
+    # lerobot-eval episodes per (checkpoint, task), run as one batch; also the SAC evaluator's episodes.
+    eval_episodes: int = 20
+    # First evaluation seed (lerobot-eval --seed; the SAC evaluator resets episode i with eval_seed + i).
+    eval_seed: int = 100_000
+    # Torch device of lerobot-train, lerobot-sodp-finetune and lerobot-eval.
+    device: str = "cpu"
+    # OMP/MKL threads of every subprocess (None = leave unset).
+    omp_threads: int | None = 1
+    # Learner threads of each fine-tune run.
+    torch_threads: int = 1
+    # How many one-core steps run at once; a lerobot-train step takes train_slots of them.
+    parallel: int = 2
+    train_slots: int = 2
+    # Extra tables: data-quality selections (beside first:0.5 and last:0.5), lambda values, unseen tasks.
+    quality_selections: tuple[str, ...] = ("first:0.1", "first:0.2")
+    lambdas: tuple[float, ...] = (0.1, 0.5, 1.0, 3.0)
+    lambda_task: str | None = None  # None = finetune_tasks[0]
+    transfer_tasks: tuple[str, ...] = ("drawer-open-v3", "plate-slide-side-v3")
+    # Extra flags passed to every lerobot-sodp-finetune / lerobot-train run.
+    extra_finetune_args: tuple[str, ...] = ()
+    extra_train_args: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        missing = [t for t in self.finetune_tasks if t not in self.pretrain_tasks]
+        if missing:
+            raise ValueError(f"preset {self.name}: fine-tune tasks {missing} are not in pretrain_tasks")
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ValueError(f"preset {self.name}: unknown variants {unknown}; known: {sorted(VARIANTS)}")
+        seen = [t for t in self.transfer_tasks if t in self.pretrain_tasks]
+        if seen:
+            raise ValueError(f"preset {self.name}: transfer tasks {seen} are pre-training tasks (not unseen)")
+
+    @property
+    def ft_env_steps(self) -> int:
+        """Nominal fine-tune budget in env steps; also the SAC-from-scratch baseline's budget."""
+        return self.ft_iterations * self.n_envs * EPISODE_LENGTH
+
+    @property
+    def ft_total_env_steps_flag(self) -> int:
+        """--finetune.total_env_steps: the budget less 1/8 iteration, so that exactly ft_iterations run.
+
+        The fine-tuner stops at the first iteration whose cumulative env steps reach the flag, and an
+        iteration counts a few steps fewer than n_envs * 500 when episodes end mid-chunk on success; with the
+        plain budget one extra iteration would run."""
+        return self.ft_env_steps - self.n_envs * EPISODE_LENGTH // 8
+
+    @property
+    def lambda_on(self) -> str:
+        return self.lambda_task or self.finetune_tasks[0]
+
+
+@dataclass(frozen=True)
+class Smoke(Preset):
+    """Validates the whole pipeline in a few minutes on 2 cores: 2 tasks, 1 fine-tune task, 1 seed, 2 variants
+    (bc: the target-buffer path; pretrain: the pre-training-data path), 2000 SAC steps per task (4 episodes,
+    two per half; also the SAC baseline's budget, so the baseline is the data run), 100 pre-training steps,
+    2 fine-tune iterations of 2 envs (2000 env steps), 2 evaluation episodes. The numbers mean nothing; every
+    code path runs."""
+
+    name: str = "smoke"
+    pretrain_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3")
+    finetune_tasks: tuple[str, ...] = ("reach-v3",)
+    sac_steps: int = 2000
+    pretrain_steps: int = 100
+    single_task_steps: int = 100
+    ft_iterations: int = 2
+    seeds: tuple[int, ...] = (0,)
+    variants: tuple[str, ...] = ("bc", "pretrain")
+    n_envs: int = 2
+    ft_eval_episodes: int = 2
+    ft_eval_freq: int = 1
+    ft_n_init_episodes: int | None = 2
+    eval_episodes: int = 2
+    quality_selections: tuple[str, ...] = ("first:0.1",)
+    lambdas: tuple[float, ...] = (0.5, 1.0)
+    transfer_tasks: tuple[str, ...] = ("drawer-open-v3",)
+
+
+@dataclass(frozen=True)
+class CpuSmall(Preset):
+    """Designed to finish in under 2 hours on 2 CPU cores (main table only).
+
+    Tasks: reach, drawer-close and button-press-topdown are fine-tuned (planners pre-trained on SAC first-half
+    buffers start in the 5-70% range on such tasks, eval/README.md "Learning effect"); push-v3 is pre-training
+    data only. Arithmetic in core-minutes (rates measured on the 2-core dev machine, eval/README.md):
+
+    - SAC data, 4 tasks x 24k steps at ~70 steps/s: 4 x 5.7 = 23
+    - SAC-from-scratch baseline, 24k env steps (the fine-tune budget), seeds 0 and 1: seed 0 with the same
+      budget *is* the data run (the same cached step); seed 1 adds 3 x 5.7 = 17
+    - conversion of 5 datasets (~40k transitions/s): 2
+    - pre-training: multi-task 5000 steps ~9 min on both cores = 18; single-task 3 x 2500 steps ~4.5 min each
+      on both cores = 27
+    - fine-tuning: 3 tasks x 5 variants x 2 seeds = 30 runs of 6 iterations x 8 envs x 500 = 24k env steps at
+      ~370 steps/s (one core each, two side by side) = 65 s, + target-buffer seeding (10 episodes, bc and
+      bc_only) ~10 s, + 3 in-training evaluations of 10 episodes ~25 s, + start-up ~15 s: 30 x ~110 s = 55
+    - lerobot-eval, 20 episodes each: 30 fine-tuned, 3 single-task and 1 multi-task (4 task groups) planners,
+      ~40 s each = 23; the SAC evaluator, 6 x ~15 s = 2
+
+    Total ~167 core-minutes = ~84 min on 2 cores perfectly packed, ~100 min with scheduling gaps
+    (lerobot-train takes both cores; the two fine-tunes of a pair rarely end together). Extra tables are not
+    in that budget: forgetting adds 30 lerobot-evals on 3 tasks (~30 core-min), lambda 6 fine-tune runs +
+    evals (~15), quality 3 pre-trainings + 18 fine-tunes + evals (~95), transfer 8 fine-tunes + evals (~20).
+    """
+
+    name: str = "cpu-small"
+    pretrain_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3", "button-press-topdown-v3", "push-v3")
+    finetune_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3", "button-press-topdown-v3")
+    sac_steps: int = 24_000
+    pretrain_steps: int = 5000
+    single_task_steps: int = 2500
+    ft_iterations: int = 6
+
+
+@dataclass(frozen=True)
+class Gpu(Preset):
+    """Documented larger preset for one GPU and >= 16 CPU cores (not run on the CPU dev machine).
+
+    MT10 pre-training data from 200k-step SAC runs per task (the MTDiff/HarmoDT release has 1M-step buffers:
+    convert those with `lerobot-sodp-convert --format=mtdiff` for the paper's own data) and the paper's
+    budgets: 5e5 pre-training steps (batch 256, DP3's UNet), 100k fine-tune env steps per task (25 iterations
+    x 8 envs x 500), 3 seeds, 50 evaluation episodes. SB3's SAC runs on the CPU: 10 x 200k steps at ~70
+    steps/s is ~8 core-hours (~2 h with 4 in parallel). Pre-training is bound by LeRobotDataset loading (~600
+    items/s per worker): 5e5 steps x 256 samples with 8 workers is ~7 h per planner, so the single-task
+    planners dominate; lower single_task_steps for a quicker run."""
+
+    name: str = "gpu"
+    pretrain_tasks: tuple[str, ...] = MT10
+    finetune_tasks: tuple[str, ...] = ("button-press-topdown-v3", "push-v3", "peg-insert-side-v3")
+    sac_steps: int = 200_000
+    pretrain_steps: int = 500_000
+    single_task_steps: int = 500_000
+    ft_iterations: int = 25
+    seeds: tuple[int, ...] = (0, 1, 2)
+    config_path: str = "policies/sodp_metaworld_unet.json"
+    batch_size: int = 256
+    num_workers: int = 8
+    ft_eval_episodes: int = 20
+    ft_eval_freq: int = 5
+    eval_episodes: int = 50
+    device: str = "cuda"
+    torch_threads: int = 2
+    parallel: int = 4
+    train_slots: int = 4
+    lambda_task: str | None = "button-press-topdown-v3"
+    transfer_tasks: tuple[str, ...] = ("plate-slide-side-v3", "handle-pull-side-v3", "basketball-v3")
+
+
+PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), Gpu())}

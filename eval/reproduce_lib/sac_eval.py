@@ -1,0 +1,80 @@
+"""Deterministic evaluation of a saved SB3 SAC model (`<task>_sac.zip`, from `lerobot-sodp-collect`).
+
+    python eval/reproduce_lib/sac_eval.py --model=DIR/reach-v3_sac.zip --task=reach-v3 --n_episodes=20 \
+        --seed=100000 --output=OUT/eval_info.json
+
+SAC acts on `state_vector()` (what it was trained on) in `MetaworldStateEnvConfig(task=T).make_single_env()`;
+episode i resets with seed + i. The output follows lerobot-eval's `eval_info.json` layout
+(`per_group[task]["pc_success"]`), so the report reads both the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def evaluate_sac(model_path: Path, task: str, n_episodes: int, seed: int) -> dict:
+    """Success rate (%), mean return and episode lengths of the SAC actor's mean action."""
+    import torch
+    from stable_baselines3 import SAC
+
+    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+
+    torch.set_num_threads(1)
+    model = SAC.load(str(model_path), device="cpu")
+    env = MetaworldStateEnvConfig(task=task).make_single_env()
+    successes, returns, lengths = [], [], []
+    try:
+        for i in range(n_episodes):
+            env.reset(seed=seed + i)
+            total, success, steps = 0.0, False, 0
+            while True:
+                obs = np.asarray(env.state_vector(), dtype=np.float32)
+                action, _ = model.predict(obs, deterministic=True)
+                _, reward, terminated, truncated, info = env.step(action)
+                total += float(reward)
+                steps += 1
+                success = success or bool(info.get("is_success", False))
+                if terminated or truncated:
+                    break
+            successes.append(success)
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    group = {
+        "pc_success": 100.0 * float(np.mean(successes)),
+        "avg_sum_reward": float(np.mean(returns)),
+        "n_episodes": n_episodes,
+        "episode_lengths": lengths,
+    }
+    return {"per_group": {task: group}, "overall": dict(group), "model": str(model_path), "seed": seed}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", required=True, type=Path)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--n_episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=100_000)
+    ap.add_argument("--output", required=True, type=Path)
+    args = ap.parse_args()
+    if not args.model.is_file():
+        raise SystemExit(f"sac_eval: no SB3 model at {args.model}")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    info = evaluate_sac(args.model, args.task, args.n_episodes, args.seed)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.output.with_suffix(".tmp")
+    tmp.write_text(json.dumps(info, indent=2) + "\n")
+    os.replace(tmp, args.output)
+    g = info["per_group"][args.task]
+    print(f"SAC {args.task}: {g['pc_success']:.1f}% success over {args.n_episodes} episodes")
+
+
+if __name__ == "__main__":
+    main()

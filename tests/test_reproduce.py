@@ -1,0 +1,268 @@
+"""eval/reproduce.py: every preset's plan (dry run), the step cache, and the paper-ordering verdicts.
+
+No CPU work: the dry runs only print commands, and the cache tests run tiny `python -c` steps.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def rp():
+    spec = importlib.util.spec_from_file_location("reproduce", REPO_ROOT / "eval" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ALL_TABLES = "main,transfer,forgetting,quality,lambda"
+
+
+@pytest.mark.parametrize("preset", ["smoke", "cpu-small", "gpu"])
+def test_dry_run_prints_every_command_and_writes_nothing(rp, preset, tmp_path, capsys):
+    out = tmp_path / "results"
+    assert rp.main([f"--preset={preset}", f"--tables={ALL_TABLES}", "--dry_run", f"--results_dir={out}"]) == 0
+    text = capsys.readouterr().out
+    assert not out.exists()  # a dry run creates nothing
+    p = rp.PRESETS[preset]
+    plan = rp.build_plan(p, tuple(rp.TABLES), out / "work")
+    assert f"{len(plan.steps)} of {len(plan.steps)} steps would run (0 cached)" in text
+    for step in plan.steps.values():
+        assert f"] {step.name} (cores" in text
+    # every CLI of the pipeline appears with its key flags
+    assert "lerobot-sodp-collect --behavior=sac" in text
+    assert "--format=flat" in text and "--select=first:0.5" in text and "--select=last:0.5" in text
+    assert f"--config_path={REPO_ROOT / p.config_path}" in text
+    assert f"--finetune.total_env_steps={p.ft_total_env_steps_flag}" in text
+    assert "--eval.use_async_envs=false" in text and "--env.render_size=64" in text
+    for variant in p.variants:
+        (reg, objective) = rp.build_plan.__globals__["VARIANTS"][variant]
+        assert any(
+            f"--finetune.reg={reg}" in s.cmd
+            and (objective == "ppo" or f"--finetune.objective={objective}" in s.cmd)
+            for s in plan.find(kind="finetune", variant=variant)
+        )
+    ft = plan.find(kind="finetune", planner="multi", variant="pretrain")
+    for s in ft:
+        assert any(a.startswith("--finetune.pretrain_dataset.root=") for a in s.cmd)
+        assert "--finetune.pretrain_dataset.repo_id=local/multi_first0.5" in s.cmd
+    # lambda = 1 is the main table's bc run, not a second one
+    assert not any("bc_lam1_" in name for name in plan.steps)
+
+
+def test_cpu_small_main_plan_counts(rp, tmp_path):
+    p = rp.PRESETS["cpu-small"]
+    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+    kinds = {k: len(plan.find(kind=k)) for k in ("sac", "data", "pretrain", "finetune", "eval")}
+    # SAC: 4 data runs + seed 1 baselines on the 3 fine-tune tasks (seed 0's baseline is the data run)
+    assert p.ft_env_steps == p.sac_steps == 24_000
+    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 30, "eval": 1 + 3 + 30 + 6}
+    # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
+    assert p.ft_total_env_steps_flag == 23_500
+    assert 5 * 4000 < p.ft_total_env_steps_flag <= 6 * 3990
+    # every dependency is a step of the plan, and pre-training waits for its data
+    for s in plan.steps.values():
+        assert all(d in plan.steps for d in s.deps)
+    multi = plan.planners["multi"]
+    assert plan.steps[multi.step].deps == (multi.data_step,)
+    assert set(plan.steps[multi.data_step].deps) == {f"sac_{t}_n24000_seed0" for t in p.pretrain_tasks}
+    assert plan.steps[multi.step].slots == 2
+
+
+def test_presets_validate_and_match_the_project(rp):
+    from lerobot_sodp.envs.metaworld_config import MT10_TASKS
+
+    assert rp.PRESETS["gpu"].pretrain_tasks == MT10_TASKS
+    base = rp.PRESETS["smoke"]
+    with pytest.raises(ValueError, match="not in pretrain_tasks"):
+        type(base)(finetune_tasks=("push-v3",))
+    with pytest.raises(ValueError, match="unknown variants"):
+        type(base)(variants=("bc", "ppo"))
+    with pytest.raises(ValueError, match="not unseen"):
+        type(base)(transfer_tasks=("reach-v3",))
+    with pytest.raises(SystemExit, match="unknown"):
+        rp.main(["--preset=smoke", "--tables=main,bogus", "--dry_run"])
+
+
+def _py(code: str) -> list[str]:
+    return [sys.executable, "-c", code]
+
+
+def test_cache_skips_finished_steps_and_redoes_partial_ones(rp, tmp_path):
+    work = tmp_path / "work"
+    counter = tmp_path / "runs.txt"
+    count = f"open({str(counter)!r}, 'a').write('{{}}\\n')"
+    out_a = rp.step_dir(work, "a") / "out.txt"
+    steps = [
+        rp.Step("a", _py(f"{count.format('a')}; open({str(out_a)!r}, 'w').write('42')")),
+        rp.Step("b", _py(f"{count.format('b')}; assert open({str(out_a)!r}).read() == '42'"), deps=("a",)),
+        rp.Step("c", _py(f"{count.format('c')}; raise SystemExit(3)")),
+        rp.Step("d", _py(count.format("d")), deps=("c", "a")),
+    ]
+    logs: list[str] = []
+    status = rp.run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
+    assert status == {"a": "done", "b": "done", "c": "failed", "d": "skipped"}
+    assert sorted(counter.read_text().split()) == ["a", "b", "c"]
+    done = json.loads((rp.step_dir(work, "a") / "done.json").read_text())
+    assert done["name"] == "a" and done["wall_s"] >= 0 and done["cmd"] == steps[0].cmd
+    assert not (rp.step_dir(work, "c") / "done.json").exists()
+    assert any("[FAILED] c (exit 3)" in line for line in logs)
+
+    # rerun: finished steps are skipped, the failed one is retried (and fails again)
+    status = rp.run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
+    assert status == {"a": "cached", "b": "cached", "c": "failed", "d": "skipped"}
+    assert sorted(counter.read_text().split()) == ["a", "b", "c", "c"]
+
+    # a folder without done.json is a crashed attempt: removed, then the step runs again
+    (rp.step_dir(work, "b") / "done.json").unlink()
+    junk = rp.step_dir(work, "b") / "partial.bin"
+    junk.write_text("half written")
+    status = rp.run_steps(steps[:2], work, slots=1, log=logs.append, poll_s=0.05)
+    assert status == {"a": "cached", "b": "done"}
+    assert not junk.exists()
+    assert sorted(counter.read_text().split()) == ["a", "b", "b", "c", "c"]
+
+    # a changed command makes a step stale, and whatever depends on it runs again too
+    steps[0].cmd = steps[0].cmd[:-1] + [steps[0].cmd[-1] + "  # edited"]
+    status = rp.run_steps(steps[:2], work, slots=2, log=logs.append, poll_s=0.05)
+    assert status == {"a": "done", "b": "done"}
+    assert any(line.startswith("[stale] a") for line in logs)
+    assert sorted(counter.read_text().split()) == ["a", "a", "b", "b", "b", "c", "c"]
+
+    # a dry run reports the cache state and runs nothing
+    status = rp.run_steps(steps, work, slots=2, dry_run=True, log=logs.append)
+    assert status == {"a": "cached", "b": "cached", "c": "dry_run", "d": "dry_run"}
+    assert sorted(counter.read_text().split()) == ["a", "a", "b", "b", "b", "c", "c"]
+
+
+def test_run_steps_rejects_bad_graphs(rp, tmp_path):
+    with pytest.raises(ValueError, match="duplicate step names"):
+        rp.run_steps([rp.Step("x", _py("")), rp.Step("x", _py(""))], tmp_path, 1)
+    with pytest.raises(ValueError, match="unknown steps"):
+        rp.run_steps([rp.Step("x", _py(""), deps=("nope",))], tmp_path, 1)
+
+
+def test_ordering_verdicts_on_hand_made_numbers(rp):
+    main = {
+        "bc": {"t1": [60, 70], "t2": [40, 50]},
+        "kl": {"t1": [10, 20], "t2": [15, 25]},
+        "none": {"t1": [10, 10], "t2": [60, 62]},
+        "bc_only": {"t1": [80, 90], "t2": [70, 80]},
+        "pretrained_multi": {"t1": [20.0], "t2": [30.0]},
+        "pretrained_single": {"t1": [25.0], "t2": [10.0]},
+    }
+    v = {x.claim: x for x in rp.ordering_verdicts(main, n_episodes=20)}
+    kl = v["bc > kl"]
+    assert kl.holds is True and kl.diff == pytest.approx(37.5) and kl.failing_tasks == ()
+    assert kl.within_noise is False and "**bc > kl: holds**" in kl.text
+    assert v["bc > pretrain"].holds is None and "not measured" in v["bc > pretrain"].text
+    # 55 vs 35.5; per-task SEs ~5-8 points (binomial over 2 x 20 episodes dominates) -> 2 SE ~14 < 19.5
+    none = v["bc > none"]
+    assert none.holds is True and none.diff == pytest.approx(19.5) and none.within_noise is False
+    assert none.failing_tasks == ("t2",) and "It fails on t2" in none.text
+    only = v["SODP (bc) > BC-only"]
+    assert only.holds is False and only.diff == pytest.approx(-25.0) and only.failing_tasks == ("t1", "t2")
+    assert "does not hold" in only.text
+    # single evaluations: binomial SEs over 20 episodes make a 7.5-point gap noise
+    multi = v["multi-task > single-task pre-training"]
+    assert multi.holds is True and multi.diff == pytest.approx(7.5) and multi.within_noise is True
+    assert multi.failing_tasks == ("t1",)
+    # ties do not count as holding; a task only one side has is left out
+    tie = rp.compare("a > b", {"t1": [50.0], "t3": [90.0]}, {"t1": [50.0]}, n_episodes=20)
+    assert tie.holds is False and tie.diff == 0 and "1 task(s)" in tie.text and "(a tie)" in tie.text
+    # 0% against 0% is still uncertain after a finite evaluation
+    zero = rp.compare("a > b", {"t1": [0.0, 0.0]}, {"t1": [0.0, 0.0]}, n_episodes=2)
+    assert zero.within_noise is True and "2 standard errors = 0.0" not in zero.text
+
+
+def _fabricate_outputs(rp, plan, rng) -> dict[str, float]:
+    """Write, for every step of `plan`, the files its CLI writes (done.json, eval_info.json, metrics.csv, the
+    SAC buffer), with made-up numbers; return eval step name -> success written."""
+    import numpy as np
+
+    from lerobot_sodp.finetune.metrics import MetricsLog
+
+    written = {}
+    for s in plan.steps.values():
+        folder = rp.step_dir(plan.work, s.name)
+        (folder / "out").mkdir(parents=True)
+        kind = s.meta["kind"]
+        if kind == "sac":
+            n = s.meta["steps"]
+            dones = np.zeros(n, np.float32)
+            dones[499::500] = 1
+            success = (rng.random(n) < 0.002).astype(np.float32)
+            np.savez(
+                folder / "out" / f"{s.meta['task']}.npz",
+                observations=np.zeros((n, 39), np.float32),
+                actions=np.zeros((n, 4), np.float32),
+                rewards=np.zeros(n, np.float32),
+                dones=dones,
+                success=success,
+            )
+        elif kind == "eval":
+            groups = {t: {"pc_success": float(rng.integers(0, 101))} for t in s.meta["tasks"]}
+            (folder / "out" / "eval_info.json").write_text(json.dumps({"per_group": groups}))
+            written[s.name] = groups
+        elif kind == "finetune":
+            log = MetricsLog(folder / "out" / "metrics.csv")
+            for it in range(1, 4):
+                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it, "seed_env_steps": 500,
+                            "eval_success_rate": it / 4})  # fmt: skip
+        (folder / "done.json").write_text(json.dumps({"name": s.name, "cmd": s.cmd, "wall_s": 60.0}))
+    return written
+
+
+def test_report_from_finished_steps(rp, tmp_path):
+    import numpy as np
+
+    p = rp.PRESETS["smoke"]
+    plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
+    written = _fabricate_outputs(rp, plan, np.random.default_rng(0))
+    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    assert set(status.values()) == {"cached"}
+    report = rp.write_report(plan, tmp_path, status, elapsed_s=12.0)
+    text = report.read_text()
+    multi = plan.planners["multi"]
+    pre = written[f"eval_{multi.step}__all"]["reach-v3"]["pc_success"]
+    bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
+    assert f"| pre-trained, multi-task (no fine-tuning) | {pre:.1f} | {pre:.1f} |" in text
+    assert f"| SODP: PPO + BC on own successes (`reg=bc`) | {bc:.1f} | {bc:.1f} |" in text
+    titles = ("## Main table", "## Does the paper's ordering hold", "## Forgetting", "## Data quality")
+    for title in (*titles, "## Lambda", "## Transfer", "## Learning curves", "## Data"):
+        assert title in text
+    assert "**bc > pretrain: " in text and "**bc > kl: not measured**" in text
+    # 4 episodes per buffer, the halves 2 each
+    assert "| reach-v3 | 4 ep, 2,000 tr," in text and "| 2 ep, 1,000 tr," in text
+    assert (tmp_path / "learning_curve_reach-v3.png").stat().st_size > 1000
+    assert (tmp_path / "metrics" / "ft_reach-v3_multi_bc_seed0.csv").exists()
+    summary = json.loads((tmp_path / "results.json").read_text())
+    assert summary["main"]["bc"]["reach-v3"] == [bc]
+    assert {v["claim"] for v in summary["verdicts"]} >= {"bc > kl", "SODP (bc) > BC-only"}
+
+
+def test_core_budget_and_no_back_filling(rp, tmp_path):
+    """A ready two-core step waits for a free pair of cores, and later one-core steps do not jump ahead."""
+    times = tmp_path / "times"
+    times.mkdir()
+
+    def timed(name: str) -> list[str]:
+        return _py(
+            f"import time; t = time.time(); time.sleep(0.4); "
+            f"open({str(times / name)!r}, 'w').write(f'{{t}} {{time.time()}}')"
+        )
+
+    steps = [rp.Step("a", timed("a")), rp.Step("b", timed("b"), slots=2), rp.Step("c", timed("c"))]
+    status = rp.run_steps(steps, tmp_path / "work", slots=2, log=lambda _: None, poll_s=0.02)
+    assert set(status.values()) == {"done"}
+    (a0, a1), (b0, b1), (c0, c1) = ([float(x) for x in (times / n).read_text().split()] for n in "abc")
+    assert b0 >= a1  # b needs both cores: it starts after a ends
+    assert c0 >= b1  # c (one core) could have run beside a, but it does not jump ahead of b
