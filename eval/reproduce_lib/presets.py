@@ -8,20 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-# MT10 as in lerobot_sodp.envs.metaworld_config.MT10_TASKS (repeated here: that module pulls in MuJoCo)
-MT10 = (
-    "reach-v3",
-    "push-v3",
-    "pick-place-v3",
-    "door-open-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "button-press-topdown-v3",
-    "peg-insert-side-v3",
-    "window-open-v3",
-    "window-close-v3",
-)
-EPISODE_LENGTH = 500  # Meta-World's episode limit: one fine-tune iteration is n_envs * 500 env steps
+from lerobot_sodp.constants import METAWORLD_MAX_EPISODE_STEPS
+from lerobot_sodp.envs.metaworld_config import MT10_TASKS
+
+MT10 = MT10_TASKS
+# Meta-World's episode limit: one fine-tune iteration is n_envs * 500 env steps
+EPISODE_LENGTH = METAWORLD_MAX_EPISODE_STEPS
 
 # Fine-tune variants of the main table: name -> (reg, objective). Lambda variants are `bc_lam<x>`.
 VARIANTS: dict[str, tuple[str, str]] = {
