@@ -1,7 +1,8 @@
 """lerobot-sodp: SODP (sub-optimal diffusion planner) as a LeRobot policy plugin.
 
-Importing this package registers, with cheap imports only, the `sodp` policy config, its processor steps
-and our env configs (`metaworld_state`, `adroit`). Heavy modules (torch nets, MuJoCo envs) load lazily.
+Importing this package registers, with cheap imports only, the `sodp` policy config and our env configs
+(`metaworld_state`, `adroit`); the processors are LeRobot's registered default steps. The planner network and
+the MuJoCo envs load only when used.
 """
 
 from lerobot_sodp.configuration_sodp import SODPConfig

@@ -4,8 +4,10 @@
         --env.type=metaworld_state --env.task=reach-v3 --finetune.n_envs=4 --finetune.total_env_steps=100000 \
         --policy.device=cpu --output_dir=outputs/ft_reach
 
-Distributed (each process its own envs, gradients all-reduced):
-    accelerate launch --num_processes=2 --cpu -m lerobot_sodp.scripts.finetune <same flags>
+Distributed (each process its own envs, gradients all-reduced through accelerate's process group):
+    torchrun --nproc_per_node=2 -m lerobot_sodp.scripts.finetune <same flags>
+(`accelerate launch --num_processes=2 --cpu` starts a single process in accelerate 1.x: `--cpu` selects its
+one-process launcher.)
 """
 
 import logging
