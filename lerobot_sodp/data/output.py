@@ -1,7 +1,10 @@
 """Where a dataset-writing CLI puts its LeRobotDataset: fields shared by lerobot-sodp-convert and -collect."""
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+
+from lerobot_sodp.data.writer import Episode, describe, write_dataset
 
 
 @dataclass
@@ -25,3 +28,30 @@ class DatasetOutputConfig:
         from lerobot.utils.constants import HF_LEROBOT_HOME
 
         return Path(HF_LEROBOT_HOME) / self.repo_id
+
+    def refuse_existing_root(self) -> Path:
+        """The output root, refused before any work is done if it exists and --overwrite is not set."""
+        root = self.output_root()
+        if root.exists() and not self.overwrite:
+            raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+        return root
+
+    def write(
+        self, episodes: Iterable[Episode], *, fps: int, features: dict, provenance: dict, **writer_kwargs
+    ) -> Path:
+        """Write the dataset (`write_dataset`) and, with --push_to_hub, push it; returns the root."""
+        root = write_dataset(
+            episodes,
+            repo_id=self.repo_id,
+            root=self.output_root(),
+            fps=fps,
+            features=features,
+            overwrite=self.overwrite,
+            provenance=provenance,
+            **writer_kwargs,
+        )
+        if self.push_to_hub:
+            from lerobot_sodp.data.hub import push_dataset
+
+            push_dataset(self.repo_id, root, private=self.private, description=describe(provenance))
+        return root

@@ -145,11 +145,8 @@ def _behavior_factory(cfg: CollectConfig):
 def collect_dataset(cfg: CollectConfig) -> Path:
     """Roll out the behaviour and write a LeRobotDataset; return its root."""
     from lerobot_sodp.data.collectors import collect_episodes, env_features
-    from lerobot_sodp.data.writer import describe, write_dataset
 
-    root = cfg.output_root()
-    if root.exists() and not cfg.overwrite:
-        raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+    cfg.refuse_existing_root()  # before the slow rollouts
     tasks = cfg.env.task_names()
     probe = cfg.env.make_single_env(tasks[0])
     features = env_features(probe)
@@ -170,21 +167,7 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     episodes = collect_episodes(
         cfg.env.make_single_env, tasks, _behavior_factory(cfg), cfg.n_episodes, cfg.seed, cfg.progress
     )
-    write_dataset(
-        episodes,
-        repo_id=cfg.repo_id,
-        root=root,
-        fps=cfg.env.fps,
-        features=features,
-        overwrite=cfg.overwrite,
-        provenance=provenance,
-        show_progress=False,
-    )
-    if cfg.push_to_hub:
-        from lerobot_sodp.data.hub import push_dataset
-
-        push_dataset(cfg.repo_id, root, private=cfg.private, description=describe(provenance))
-    return root
+    return cfg.write(episodes, fps=cfg.env.fps, features=features, provenance=provenance, show_progress=False)
 
 
 @parser.wrap()

@@ -24,7 +24,7 @@ from lerobot_sodp.data.formats import READERS, Source, get_reader
 from lerobot_sodp.data.output import DatasetOutputConfig
 from lerobot_sodp.data.select import parse_selection, select_episodes
 from lerobot_sodp.data.validate import SourceError
-from lerobot_sodp.data.writer import Episode, describe, write_dataset
+from lerobot_sodp.data.writer import Episode
 
 logger = logging.getLogger("lerobot_sodp.convert")
 
@@ -95,9 +95,7 @@ def iter_episodes(source: Source, picks: list[list[int]]) -> Iterator[Episode]:
 
 def convert(cfg: ConvertConfig) -> Path:
     """Run one conversion; return the dataset root."""
-    root = cfg.output_root()
-    if root.exists() and not cfg.overwrite:
-        raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+    root = cfg.refuse_existing_root()
     source = get_reader(cfg.format)(cfg)
     picks, counts = selected_episodes(source, cfg.select)
     provenance = {
@@ -111,22 +109,15 @@ def convert(cfg: ConvertConfig) -> Path:
         "tasks": counts,
         **source.provenance,
     }
-    write_dataset(
+    cfg.write(
         iter_episodes(source, picks),
-        repo_id=cfg.repo_id,
-        root=root,
         fps=source.fps,
         features=source.features,
-        overwrite=cfg.overwrite,
         provenance=provenance,
         show_progress=cfg.progress,
         total=provenance["episodes"],
     )
     logger.info(f"Wrote {provenance['episodes']} episodes, {provenance['transitions']} frames to {root}")
-    if cfg.push_to_hub:
-        from lerobot_sodp.data.hub import push_dataset
-
-        push_dataset(cfg.repo_id, root, private=cfg.private, description=describe(provenance))
     return root
 
 
