@@ -47,6 +47,26 @@ def make_state_dataset(
     return root
 
 
+def sodp_train_args(
+    repo_id: str, root: Path, out: Path, steps: int = 30, batch_size: int = 8, extra: tuple[str, ...] = ()
+) -> list[str]:
+    """A short offline `lerobot-train --policy.type=sodp` command line on the CPU."""
+    return [
+        "lerobot-train",
+        "--policy.type=sodp",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        *extra,
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        f"--output_dir={out}",
+    ]
+
+
 def run_cli(args: list[str], timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
     """Run one of the venv's console scripts offline; fail with its output if it exits non-zero."""
     full_env = {

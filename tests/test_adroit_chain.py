@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import run_cli
+from helpers import run_cli, sodp_train_args
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.constants import OBS_POINTCLOUD, OBS_STATE
@@ -32,22 +32,7 @@ def _collect(root, episode_length: int) -> None:
 
 
 def _train(root, out, steps: int) -> None:
-    res = run_cli(
-        [
-            "lerobot-train",
-            "--policy.type=sodp",
-            "--dataset.repo_id=local/door",
-            f"--dataset.root={root}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            *ADROIT_POLICY,
-            f"--steps={steps}",
-            "--batch_size=8",
-            "--num_workers=0",
-            "--env_eval_freq=0",
-            f"--output_dir={out}",
-        ]
-    )
+    res = run_cli(sodp_train_args("local/door", root, out, steps=steps, extra=tuple(ADROIT_POLICY)))
     assert res.returncode == 0, res.stderr[-3000:]
 
 

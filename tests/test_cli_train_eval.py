@@ -5,19 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import make_state_dataset, run_cli
-
-TRAIN_ARGS = [
-    "lerobot-train",
-    "--policy.type=sodp",
-    "--dataset.repo_id=local/x",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--steps=30",
-    "--batch_size=8",
-    "--num_workers=0",
-    "--env_eval_freq=0",
-]
+from helpers import make_state_dataset, run_cli, sodp_train_args
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +13,7 @@ def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
     root = make_state_dataset(tmp / "ds", n_episodes=3, length=40)
     out = tmp / "O"
-    res = run_cli([*TRAIN_ARGS, f"--dataset.root={root}", f"--output_dir={out}"])
+    res = run_cli(sodp_train_args("local/x", root, out))
     assert res.returncode == 0, res.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model"
 
@@ -89,7 +77,7 @@ def test_acceptance_command_with_default_episode_length(trained, tmp_path):
 
 def test_train_refuses_dataset_without_usable_observation(tmp_path):
     root = make_state_dataset(tmp_path / "ds", n_episodes=2, length=20, obs_key="extra.state")
-    res = run_cli([*TRAIN_ARGS, "--steps=2", f"--dataset.root={root}", f"--output_dir={tmp_path / 'O'}"])
+    res = run_cli(sodp_train_args("local/x", root, tmp_path / "O", steps=2))
     assert res.returncode != 0
     assert "SODP needs at least one usable observation" in res.stderr
     assert "observation.state" in res.stderr
@@ -97,6 +85,6 @@ def test_train_refuses_dataset_without_usable_observation(tmp_path):
 
 def test_train_refuses_wrong_action_shape(tmp_path):
     root = make_state_dataset(tmp_path / "ds", n_episodes=2, length=20, act_shape=(4, 2))
-    res = run_cli([*TRAIN_ARGS, "--steps=2", f"--dataset.root={root}", f"--output_dir={tmp_path / 'O'}"])
+    res = run_cli(sodp_train_args("local/x", root, tmp_path / "O", steps=2))
     assert res.returncode != 0
     assert "'action' must have shape (A,), got (4, 2)" in res.stderr

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from helpers import sodp_train_args
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from replay_data import write_mtdiff
 
@@ -35,19 +36,7 @@ def test_converted_dataset_trains_and_policy_collects(tmp_path):
         "--progress=false",
     )
     out = tmp_path / "train"
-    run(
-        "lerobot-train",
-        "--policy.type=sodp",
-        "--dataset.repo_id=local/mtd",
-        f"--dataset.root={ds_root}",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--steps=4",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
-        f"--output_dir={out}",
-    )
+    run(*sodp_train_args("local/mtd", ds_root, out, steps=4, batch_size=4))
     ckpt = out / "checkpoints/last/pretrained_model"
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "sodp" and cfg["input_features"]["observation.state"]["shape"] == [39]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import make_state_dataset, run_cli
+from helpers import make_state_dataset, run_cli, sodp_train_args
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_sodp.finetune.buffers import episode_segments
@@ -23,21 +23,7 @@ def build_pretrained_checkpoint(base: Path) -> Path:
         data = base / "pretrain_data"
         if not data.exists():
             make_state_dataset(data, repo_id="local/ft")
-        out = run_cli(
-            [
-                "lerobot-train",
-                "--policy.type=sodp",
-                "--dataset.repo_id=local/ft",
-                f"--dataset.root={data}",
-                "--policy.device=cpu",
-                "--policy.push_to_hub=false",
-                "--steps=30",
-                "--batch_size=8",
-                "--num_workers=0",
-                "--env_eval_freq=0",
-                f"--output_dir={base / 'pretrain'}",
-            ]
-        )
+        out = run_cli(sodp_train_args("local/ft", data, base / "pretrain"))
         assert out.returncode == 0, out.stderr[-3000:]
     return ckpt
 
