@@ -27,6 +27,10 @@ def main() -> None:
     ap.add_argument("--n_envs", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=2)
     ap.add_argument("--torch_threads", type=int, default=1)
+    ap.add_argument("--ft_denoising_steps", type=int, default=None, help="None = the fine-tuner's default")
+    ap.add_argument("--update_epochs", type=int, default=None, help="None = the fine-tuner's default")
+    ap.add_argument("--update_threads", type=int, default=None, help="None = --torch_threads")
+    ap.add_argument("--env_groups", type=int, default=None, help="None = the fine-tuner's default")
     args = ap.parse_args()
 
     from lerobot.configs.policies import PreTrainedConfig
@@ -34,8 +38,8 @@ def main() -> None:
     import lerobot_sodp  # noqa: F401
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.rollout import vec_reset, vec_step
-    from lerobot_sodp.finetune.trainer import Finetuner
+    from lerobot_sodp.finetune.rollout import vec_reset, vec_step_async, vec_step_wait
+    from lerobot_sodp.finetune.trainer import Finetuner, update_threads
 
     torch.set_num_threads(args.torch_threads)
     policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=["--device=cpu"])
@@ -50,20 +54,33 @@ def main() -> None:
                 eval_freq=-1,
                 save_freq=0,
                 torch_threads=args.torch_threads,
+                **{
+                    k: v
+                    for k, v in (
+                        ("ft_denoising_steps", args.ft_denoising_steps),
+                        ("update_epochs", args.update_epochs),
+                        ("update_threads", args.update_threads),
+                        ("env_groups", args.env_groups),
+                    )
+                    if v is not None
+                },
             ),
             output_dir=Path(tmp) / "run",
         )
         trainer = Finetuner(cfg)
         try:
-            vec = trainer.train_env
-            chunk_shape = vec.single_action_space.shape
+            envs = trainer.train_env
+            chunk_shape = envs.single_action_space.shape
             rng = np.random.default_rng(0)
-            vec_reset(vec, list(range(args.n_envs)), None)
+            for vec, sl in zip(envs.groups, envs.slices, strict=True):
+                vec_reset(vec, list(range(args.n_envs))[sl], None)
             steps, t0 = 0, time.perf_counter()
-            for _ in range(trainer.n_steps * args.iterations):
-                actions = rng.uniform(-1, 1, size=(args.n_envs, *chunk_shape)).astype(np.float32)
-                _, _, _, _, info = vec_step(vec, actions, None)
-                steps += int(np.sum(info["chunk_env_steps"]))
+            for _ in range(trainer.n_steps * args.iterations):  # every env stepping at once
+                for vec in envs.groups:
+                    actions = rng.uniform(-1, 1, size=(vec.num_envs, *chunk_shape)).astype(np.float32)
+                    vec_step_async(vec, actions)
+                for vec in envs.groups:
+                    steps += int(np.sum(vec_step_wait(vec, None)[4]["chunk_env_steps"]))
             raw = steps / (time.perf_counter() - t0)
 
             steps, t_roll, t_upd = 0, 0.0, 0.0
@@ -72,7 +89,8 @@ def main() -> None:
                 trainer.rollout()
                 t1 = time.perf_counter()
                 adv, ret, _ = trainer.advantages(trainer.storage)
-                trainer.update(trainer.storage, adv, ret)
+                with update_threads(args.update_threads):
+                    trainer.update(trainer.storage, adv, ret)
                 t_upd += time.perf_counter() - t1
                 t_roll += t1 - t0
                 steps += int(trainer.storage.env_steps.sum())
@@ -81,7 +99,9 @@ def main() -> None:
             trainer.close()
     print(
         f"task={args.task} n_envs={args.n_envs} iterations={args.iterations} "
-        f"torch_threads={args.torch_threads}"
+        f"torch_threads={args.torch_threads} ft_denoising_steps={cfg.finetune.ft_denoising_steps} "
+        f"update_epochs={cfg.finetune.update_epochs} update_threads={args.update_threads} "
+        f"env_groups={cfg.finetune.env_groups}"
     )
     print(f"raw env steps/s (random actions, same chunked async envs): {raw:.0f}")
     print(f"fine-tune env steps/s (rollout + update):                  {ft:.0f}")

@@ -172,12 +172,13 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
 
 
 def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
-    """torchrun (what `accelerate launch --multi_gpu` runs; `accelerate launch --cpu` starts one process
-    only)."""
+    """accelerate's multi-process launcher on a CPU-only machine (`--cpu` starts one process only: next
+    test)."""
     out = tmp_path / "ft"
     res = run_cli(
         [
-            "torchrun", "--nproc_per_node=2", "--master_port=29633", "-m", "lerobot_sodp.scripts.finetune",
+            "accelerate", "launch", "--multi_gpu", "--num_processes=2", "--main_process_port=29633",
+            "-m", "lerobot_sodp.scripts.finetune",
             f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
             "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=64",
             "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
@@ -194,3 +195,23 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
     assert (
         rows[0]["phase"] == "seed" and int(rows[0]["episodes"]) == 4 and int(rows[0]["seed_env_steps"]) == 32
     )
+
+
+def test_accelerate_cpu_launch_runs_one_process_and_says_so(pretrained, tmp_path):
+    out = tmp_path / "ft"
+    res = run_cli(
+        [
+            "accelerate", "launch", "--cpu", "--num_processes=2", "--main_process_port=29634",
+            "-m", "lerobot_sodp.scripts.finetune",
+            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
+            "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=32",
+            "--finetune.n_init_episodes=0", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
+            "--policy.device=cpu", f"--output_dir={out}",
+        ],
+        timeout=240,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "accelerate launch --cpu started ONE process" in res.stderr
+    assert "--multi_gpu --num_processes=N" in res.stderr
+    state = out / "checkpoints" / "last" / "training_state"
+    assert (state / "finetune_state_rank0.pt").is_file() and not (state / "finetune_state_rank1.pt").exists()

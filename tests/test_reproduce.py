@@ -64,7 +64,11 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     kinds = {k: len(plan.find(kind=k)) for k in ("sac", "data", "pretrain", "finetune", "eval")}
     # SAC: 4 data runs + seed 1 baselines on the 3 fine-tune tasks (seed 0's baseline is the data run)
     assert p.ft_env_steps == p.sac_steps == 24_000
-    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 30, "eval": 1 + 3 + 30 + 6}
+    # fine-tunes: 3 tasks x 5 variants x 2 seeds from the multi-task planner + 3 x 2 SODP runs from the
+    # single-task planners
+    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 30 + 6, "eval": 1 + 3 + 36 + 6}
+    single = plan.planners["single-reach-v3"]
+    assert plan.steps["ft_reach-v3_single-reach-v3_bc_seed1"].deps == (single.step,)
     # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
     assert p.ft_total_env_steps_flag == 23_500
     assert 5 * 4000 < p.ft_total_env_steps_flag <= 6 * 3990
@@ -172,7 +176,7 @@ def test_ordering_verdicts_on_hand_made_numbers(rp):
     assert only.holds is False and only.diff == pytest.approx(-25.0) and only.failing_tasks == ("t1", "t2")
     assert "does not hold" in only.text
     # single evaluations: binomial SEs over 20 episodes make a 7.5-point gap noise
-    multi = v["multi-task > single-task pre-training"]
+    multi = v["multi-task > single-task pre-training (before fine-tuning)"]
     assert multi.holds is True and multi.diff == pytest.approx(7.5) and multi.within_noise is True
     assert multi.failing_tasks == ("t1",)
     # ties do not count as holding; a task only one side has is left out
@@ -236,6 +240,10 @@ def test_report_from_finished_steps(rp, tmp_path):
     bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
     assert f"| pre-trained, multi-task (no fine-tuning) | {pre:.1f} | {pre:.1f} |" in text
     assert f"| SODP: PPO + BC on own successes (`reg=bc`) | {bc:.1f} | {bc:.1f} |" in text
+    single = plan.planners["single-reach-v3"]
+    single_bc = written[f"eval_ft_reach-v3_{single.label}_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
+    assert f"| SODP from the single-task planner (`reg=bc`) | {single_bc:.1f} | {single_bc:.1f} |" in text
+    assert "**multi-task > single-task pre-training (after SODP fine-tuning): " in text
     titles = ("## Main table", "## Does the paper's ordering hold", "## Forgetting", "## Data quality")
     for title in (*titles, "## Lambda", "## Transfer", "## Learning curves", "## Data"):
         assert title in text

@@ -289,6 +289,10 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
                 main_runs.append(plan.finetune(multi, task, variant, seed))
     for t, single in singles.items():
         plan.evaluate(single.step, single.ckpt, (t,), t)
+    if p.single_task_finetune:
+        for seed in p.seeds:
+            for t, single in singles.items():
+                plan.finetune(single, t, "bc", seed)
     quality = {}
     if "quality" in tables:
         for sel in (*p.quality_selections, NEAR_OPTIMAL):

@@ -46,6 +46,8 @@ class Preset:
     seeds: tuple[int, ...] = (0, 1)
     # Fine-tune variants of the main table (keys of VARIANTS).
     variants: tuple[str, ...] = tuple(VARIANTS)
+    # Also fine-tune (reg=bc) each single-task planner on its task: multi- vs single-task after fine-tuning.
+    single_task_finetune: bool = True
     # Seed of the SAC runs that make the data (a baseline run with the same seed and budget is the same run).
     collect_seed: int = 0
     # lerobot-train preset, batch size and data-loading workers.

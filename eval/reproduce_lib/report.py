@@ -29,6 +29,7 @@ NAMES = {
     "kl": "PPO + KL to pre-trained (`reg=kl`)",
     "pretrain": "PPO + pre-training loss (`reg=pretrain`)",
     "bc_only": "BC only, no PPO (`objective=bc_only`)",
+    "single_bc": "SODP from the single-task planner (`reg=bc`)",
     "sac": "SAC from scratch, same env-step budget",
 }
 # The paper's orderings (SODP.md §4): (claim, better method, worse method)
@@ -37,7 +38,8 @@ CLAIMS = (
     ("bc > pretrain", "bc", "pretrain"),
     ("bc > none", "bc", "none"),
     ("SODP (bc) > BC-only", "bc", "bc_only"),
-    ("multi-task > single-task pre-training", "pretrained_multi", "pretrained_single"),
+    ("multi-task > single-task pre-training (before fine-tuning)", "pretrained_multi", "pretrained_single"),
+    ("multi-task > single-task pre-training (after SODP fine-tuning)", "bc", "single_bc"),
 )
 
 Numbers = dict[str, list[float]]  # task -> values (one per seed), in percent
@@ -189,6 +191,11 @@ def main_numbers(plan: Plan) -> dict[str, Numbers]:
     for variant in p.variants:  # the transfer table's runs share planner and variant: keep the main tasks
         runs = finetune_numbers(plan, planner="multi", variant=variant)
         table[variant] = {t: v for t, v in runs.items() if t in p.finetune_tasks}
+    table["single_bc"] = {}
+    for t in p.finetune_tasks:
+        runs = finetune_numbers(plan, planner=f"single-{t}", variant="bc", task=t)
+        if runs.get(t):
+            table["single_bc"][t] = runs[t]
     table["sac"] = {}
     for s in plan.find(kind="sac", steps=p.ft_env_steps):
         if s.meta["task"] in p.finetune_tasks and s.meta["seed"] in p.seeds:
@@ -221,10 +228,11 @@ def machine() -> str:
     )
 
 
-def _ft_cost(plan: Plan, **meta) -> tuple[str, str, str]:
-    """Mean fine-tune env steps, seeding env steps and wall minutes per run matching `meta`."""
+def _ft_cost(plan: Plan, planners: tuple[str, ...], **meta) -> tuple[str, str, str]:
+    """Mean fine-tune env steps, seeding env steps and wall minutes per run of `planners` matching `meta`."""
     steps, seeding, walls = [], [], []
-    for s in plan.find(kind="finetune", **meta):
+    found = [s for label in planners for s in plan.find(kind="finetune", planner=label, **meta)]
+    for s in found:
         if s.meta["task"] not in plan.preset.finetune_tasks:
             continue
         csv_path = plan.out(s.name) / "metrics.csv"
@@ -362,7 +370,8 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
     # main table
     header = ["method"] + tasks + ["mean"]
     rows = []
-    for key in ["pretrained_multi", "pretrained_single", *p.variants, "sac"]:
+    singles = ["single_bc"] if p.single_task_finetune else []
+    for key in ["pretrained_multi", "pretrained_single", *p.variants, *singles, "sac"]:
         nums = main.get(key, {})
         rows.append([NAMES[key]] + [fmt_cell(nums.get(t)) for t in tasks] + [_mean_over_tasks(nums, tasks)])
     lines += ["## Main table: success (%) on the fine-tune tasks", "", md_table(header, rows), ""]
@@ -378,7 +387,9 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
                  f"{wall / 60:.1f}" if wall else "-"]
             )  # fmt: skip
     for variant in p.variants:
-        rows.append([NAMES[variant], *_ft_cost(plan, planner="multi", variant=variant)])
+        rows.append([NAMES[variant], *_ft_cost(plan, ("multi",), variant=variant)])
+    if p.single_task_finetune:
+        rows.append([NAMES["single_bc"], *_ft_cost(plan, tuple(f"single-{t}" for t in tasks), variant="bc")])
     sac_walls = [
         _wall(plan, s.name) for s in plan.find(kind="sac", steps=p.ft_env_steps) if s.meta["task"] in tasks
     ]
@@ -414,8 +425,9 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
         + "."
         + (f" Within noise at this scale: {'; '.join(noisy)}." if noisy else ""),
         "",
-        "The multi- vs single-task comparison is between the pre-trained planners (before fine-tuning); the "
-        "transfer table, when run, compares them after fine-tuning on unseen tasks.",
+        "Multi- vs single-task is compared twice on the fine-tune tasks: between the pre-trained planners, "
+        "and after SODP fine-tuning of each (same budget and seeds); the transfer table, when run, compares "
+        "them after fine-tuning on unseen tasks.",
         "",
     ]
 

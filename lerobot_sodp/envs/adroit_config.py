@@ -132,6 +132,11 @@ class AdroitEnvConfig(EnvConfig):
     def task_names(self) -> list[str]:
         return [self.task]
 
+    @property
+    def worker_modules(self) -> tuple[str, ...]:
+        """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
+        return (__name__, "lerobot_sodp.envs.adroit", "gymnasium_robotics", "mujoco", "open3d")
+
     def make_single_env(self, task: str | None = None) -> gym.Env:
         """One un-vectorised env for `task` (default: this config's task)."""
         from lerobot_sodp.envs.adroit import AdroitPointCloudEnv

@@ -114,6 +114,11 @@ class MetaworldStateEnvConfig(EnvConfig):
     def task_names(self) -> list[str]:
         return resolve_metaworld_tasks(self.task)
 
+    @property
+    def worker_modules(self) -> tuple[str, ...]:
+        """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
+        return (__name__, "lerobot_sodp.envs.metaworld_state", "metaworld", "mujoco")
+
     def make_single_env(self, task: str | None = None) -> gym.Env:
         """One un-vectorised env for `task` (default: the only task of this config)."""
         from lerobot_sodp.envs.metaworld_state import MetaworldStateEnv

@@ -2,17 +2,36 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import multiprocessing
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode
 
+_FORKSERVER_PRELOAD: list[str] = []
 
-def make_vector_env(make_one: Callable[[], gym.Env], n_envs: int, use_async: bool) -> gym.vector.VectorEnv:
+
+def preload_in_forkserver(modules: Sequence[str]) -> None:
+    """Import `modules` once in the forkserver that async env workers fork from.
+
+    Each worker otherwise imports torch, LeRobot and the simulator itself when it unpickles its env factory:
+    ~480 MB private memory per Meta-World worker, ~110 MB when these pages are shared copy-on-write (measured
+    with /proc/<pid>/smaps_rollup). Takes effect only before the process's forkserver starts, i.e. at its
+    first async env; later calls add nothing to running workers but cost nothing.
+    """
+    _FORKSERVER_PRELOAD.extend(m for m in modules if m not in _FORKSERVER_PRELOAD)
+    multiprocessing.get_context("forkserver").set_forkserver_preload(list(_FORKSERVER_PRELOAD))
+
+
+def make_vector_env(
+    make_one: Callable[[], gym.Env], n_envs: int, use_async: bool, preload: Sequence[str] = ()
+) -> gym.vector.VectorEnv:
+    """`preload`: modules the workers need (see `preload_in_forkserver`)."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     fns = [make_one for _ in range(n_envs)]
-    if use_async and n_envs > 1:
+    if use_async:  # also for one env: its worker process keeps a crash out of the caller
+        preload_in_forkserver(preload)
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
@@ -32,6 +51,7 @@ def make_eval_envs(env_cfg, n_envs: int, use_async: bool) -> dict[str, dict[int,
             return env_cfg.make_single_env(name)
 
         if use_async and n_envs > 1:
+            preload_in_forkserver(env_cfg.worker_modules)
             out[name] = {0: _LazyAsyncVectorEnv([make_one] * n_envs)}
         else:
             out[name] = {0: make_vector_env(make_one, n_envs, use_async=False)}

@@ -41,6 +41,9 @@ class FinetuneConfig:
     n_steps: int | None = None
     # Use gymnasium's AsyncVectorEnv (one worker process per env) instead of SyncVectorEnv.
     async_envs: bool = True
+    # The async training envs run as this many groups, pipelined: the policy samples one group's chunks while
+    # the others execute theirs (rollout.EnvGroups; 1 = step all envs at once).
+    env_groups: int = 2
     # Seconds a vector-env call may take before the workers are declared hung and restarted.
     env_timeout_s: float = 120.0
     # How many times per run crashed/hung env workers are restarted before giving up.
@@ -111,6 +114,9 @@ class FinetuneConfig:
     save_freq: int = 10
     # torch intra-op threads of the learner (None = torch's default).
     torch_threads: int | None = None
+    # Threads of the update phase only (None = torch_threads): the env workers are idle then, so a run that
+    # has the machine to itself can give the update every core (eval/bench_finetune.py).
+    update_threads: int | None = None
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -133,7 +139,14 @@ class FinetuneConfig:
             raise ValueError(
                 "--finetune.reg=pretrain needs --finetune.pretrain_dataset.root=<LeRobotDataset root>."
             )
-        for name in ("n_envs", "total_env_steps", "update_epochs", "minibatch_size", "target_size"):
+        for name in (
+            "n_envs",
+            "env_groups",
+            "total_env_steps",
+            "update_epochs",
+            "minibatch_size",
+            "target_size",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"--finetune.{name} must be >= 1, got {getattr(self, name)}.")
         if self.n_init_episodes < 0:

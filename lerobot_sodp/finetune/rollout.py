@@ -9,6 +9,7 @@ chunk.
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -110,10 +111,19 @@ class ChunkEnv(gym.Wrapper):
 
 
 def make_chunk_vector_env(
-    make_one: Callable[[], gym.Env], n_envs: int, n_obs_steps: int, n_action_steps: int, use_async: bool
+    make_one: Callable[[], gym.Env],
+    n_envs: int,
+    n_obs_steps: int,
+    n_action_steps: int,
+    use_async: bool,
+    preload: tuple[str, ...] = (),
 ) -> gym.vector.VectorEnv:
+    """`preload`: the env's worker modules (`EnvConfig.worker_modules`), imported once in the forkserver."""
     return make_vector_env(
-        _ChunkEnvFactory(make_one, n_obs_steps, n_action_steps), n_envs=n_envs, use_async=use_async
+        _ChunkEnvFactory(make_one, n_obs_steps, n_action_steps),
+        n_envs=n_envs,
+        use_async=use_async,
+        preload=(__name__, *preload),
     )
 
 
@@ -130,23 +140,85 @@ class _ChunkEnvFactory:
 
 
 def vec_reset(vec: gym.vector.VectorEnv, seeds: list[int], timeout: float | None):
+    vec_reset_async(vec, seeds)
+    return vec_reset_wait(vec, timeout)
+
+
+def vec_step(vec: gym.vector.VectorEnv, actions: np.ndarray, timeout: float | None):
+    vec_step_async(vec, actions)
+    return vec_step_wait(vec, timeout)
+
+
+# Split calls (async envs step in their workers between the two; sync envs run everything in the wait call),
+# each failure reported as EnvWorkerError so that the trainer restarts the workers.
+def vec_reset_async(vec: gym.vector.VectorEnv, seeds: list[int]) -> None:
     try:
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             vec.reset_async(seed=seeds)
+        else:
+            vec._sodp_pending = ("reset", seeds)
+    except Exception as e:
+        raise EnvWorkerError(f"env reset failed: {type(e).__name__}: {e}") from e
+
+
+def vec_reset_wait(vec: gym.vector.VectorEnv, timeout: float | None):
+    try:
+        if isinstance(vec, gym.vector.AsyncVectorEnv):
             return vec.reset_wait(timeout=timeout)
+        _, seeds = vec.__dict__.pop("_sodp_pending")
         return vec.reset(seed=seeds)
     except Exception as e:
         raise EnvWorkerError(f"env reset failed: {type(e).__name__}: {e}") from e
 
 
-def vec_step(vec: gym.vector.VectorEnv, actions: np.ndarray, timeout: float | None):
+def vec_step_async(vec: gym.vector.VectorEnv, actions: np.ndarray) -> None:
     try:
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             vec.step_async(actions)
+        else:
+            vec._sodp_pending = ("step", actions)
+    except Exception as e:
+        raise EnvWorkerError(f"env step failed: {type(e).__name__}: {e}") from e
+
+
+def vec_step_wait(vec: gym.vector.VectorEnv, timeout: float | None):
+    try:
+        if isinstance(vec, gym.vector.AsyncVectorEnv):
             return vec.step_wait(timeout=timeout)
+        _, actions = vec.__dict__.pop("_sodp_pending")
         return vec.step(actions)
     except Exception as e:
         raise EnvWorkerError(f"env step failed: {type(e).__name__}: {e}") from e
+
+
+class EnvGroups:
+    """The training envs as `n_groups` vector envs of near-equal size, stepped in turn.
+
+    While one group's workers execute their chunks, the learner samples the next group's chunks, so a
+    rollout costs about max(policy, env) rather than their sum when the machine has a core for each
+    (eval/bench_finetune.py). Env i of the rollout is env i - offset of its group.
+    """
+
+    def __init__(self, make_vec: Callable[[int], gym.vector.VectorEnv], n_envs: int, n_groups: int):
+        n_groups = max(1, min(n_groups, n_envs))
+        sizes = [n_envs // n_groups + (g < n_envs % n_groups) for g in range(n_groups)]
+        starts = np.cumsum([0, *sizes[:-1]])
+        self.slices = [slice(int(a), int(a) + n) for a, n in zip(starts, sizes, strict=True)]
+        self.groups: list[gym.vector.VectorEnv] = []
+        try:
+            for n in sizes:
+                self.groups.append(make_vec(n))
+        except BaseException:
+            self.close()
+            raise
+        self.num_envs = n_envs
+        self.single_action_space = self.groups[0].single_action_space
+
+    def close(self, terminate: bool = False) -> None:
+        for vec in self.groups:
+            with contextlib.suppress(Exception):  # closing dead workers must not mask the real error
+                vec.close(terminate=terminate)
+            vec.closed = True  # nothing left to close when it is garbage-collected
 
 
 class ObservationAdapter:
@@ -210,7 +282,7 @@ def executed_actions(chunks: Tensor, n_obs_steps: int, n_action_steps: int) -> T
 
 @torch.no_grad()
 def collect(
-    vec: gym.vector.VectorEnv,
+    envs: EnvGroups,
     seeds: list[int],
     chain,
     adapter: ObservationAdapter,
@@ -221,26 +293,23 @@ def collect(
 ) -> list[dict]:
     """Rollout phase: reset with `seeds`, run storage.n_steps chunks per env, fill `storage`.
 
+    The groups are pipelined: group g's chunk t is sampled while the other groups' chunks are executing.
     Returns the episodes that ended in this rollout: [{"success", "return", "length"}].
     """
     cfg = chain.policy.config
-    raw, _ = vec_reset(vec, seeds, timeout)
-    obs = adapter(raw)
-    episodes = []
-    for t in range(storage.n_steps):
-        if should_stop is not None and should_stop():
-            raise RolloutInterruptedError
-        chains, log_probs = chain.sample(obs)
-        actions = postprocessor(executed_actions(chains[:, -1], cfg.n_obs_steps, cfg.n_action_steps))
-        raw, reward, _, _, info = vec_step(vec, actions.cpu().numpy(), timeout)
-        for k in storage.obs:
-            storage.obs[k][t] = obs[k].cpu()
-        storage.chains[t] = chains.cpu()
-        storage.log_probs[t] = log_probs.cpu()
-        storage.rewards[t] = torch.as_tensor(reward, dtype=torch.float32)
-        storage.dones[t] = torch.as_tensor(info["episode_done"])
-        storage.chunk_success[t] = torch.as_tensor(info["chunk_success"])
-        storage.env_steps[t] = torch.as_tensor(info["chunk_env_steps"])
+    episodes: list[dict] = []
+    for vec, sl in zip(envs.groups, envs.slices, strict=True):
+        vec_reset_async(vec, seeds[sl])
+    obs = [adapter(vec_reset_wait(vec, timeout)[0]) for vec in envs.groups]
+
+    def finish(g: int, t: int) -> None:
+        """Collect group g's chunk t from its workers."""
+        raw, reward, _, _, info = vec_step_wait(envs.groups[g], timeout)
+        sl = envs.slices[g]
+        storage.rewards[t, sl] = torch.as_tensor(reward, dtype=torch.float32)
+        storage.dones[t, sl] = torch.as_tensor(info["episode_done"])
+        storage.chunk_success[t, sl] = torch.as_tensor(info["chunk_success"])
+        storage.env_steps[t, sl] = torch.as_tensor(info["chunk_env_steps"])
         for e in np.flatnonzero(info["episode_done"]):
             episodes.append(
                 {
@@ -249,9 +318,35 @@ def collect(
                     "length": int(info["episode_length"][e]),
                 }
             )
-        obs = adapter(raw)
+        obs[g] = adapter(raw)
+
+    in_flight = [False] * len(envs.groups)
+    try:
+        for t in range(storage.n_steps):
+            for g, (vec, sl) in enumerate(zip(envs.groups, envs.slices, strict=True)):
+                if should_stop is not None and should_stop():
+                    raise RolloutInterruptedError
+                if t > 0:
+                    in_flight[g] = False
+                    finish(g, t - 1)
+                chains, log_probs = chain.sample(obs[g])
+                actions = postprocessor(executed_actions(chains[:, -1], cfg.n_obs_steps, cfg.n_action_steps))
+                vec_step_async(vec, actions.cpu().numpy())
+                in_flight[g] = True
+                for k in storage.obs:
+                    storage.obs[k][t, sl] = obs[g][k].cpu()
+                storage.chains[t, sl] = chains.cpu()
+                storage.log_probs[t, sl] = log_probs.cpu()
+        for g in range(len(envs.groups)):
+            in_flight[g] = False
+            finish(g, storage.n_steps - 1)
+    except RolloutInterruptedError:
+        for g in np.flatnonzero(in_flight):  # leave no step pending: the envs are reset next time
+            with contextlib.suppress(EnvWorkerError):
+                vec_step_wait(envs.groups[g], timeout)
+        raise
     for k in storage.next_obs:
-        storage.next_obs[k] = obs[k].cpu()
+        storage.next_obs[k] = torch.cat([o[k].cpu() for o in obs])
     return episodes
 
 

@@ -31,6 +31,7 @@ from lerobot_sodp.finetune.chain import FineTunedChain
 from lerobot_sodp.finetune.config import FinetunePipelineConfig
 from lerobot_sodp.finetune.metrics import MetricsLog, plot_learning_curve
 from lerobot_sodp.finetune.rollout import (
+    EnvGroups,
     EnvWorkerError,
     ObservationAdapter,
     RolloutInterruptedError,
@@ -53,6 +54,18 @@ def _episode_length(env_cfg) -> int:
         length = env.unwrapped._max_episode_steps
         env.close()
     return int(length)
+
+
+@contextlib.contextmanager
+def update_threads(n: int | None):
+    """torch intra-op threads set to `n` inside the block (None: unchanged)."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class Finetuner:
@@ -125,7 +138,7 @@ class Finetuner:
             )
         self.task = tasks[0]
         self.n_steps = ft.n_steps or math.ceil(_episode_length(self.env_cfg) / pcfg.n_action_steps)
-        self.train_env = self._make_env(ft.n_envs)
+        self.train_env = self._make_train_envs()
         self.eval_env = None
         self.storage = RolloutStorage.allocate(
             self.n_steps, ft.n_envs, self.obs_shapes, self.chain_shape, len(self.chain.ft_indices)
@@ -151,11 +164,20 @@ class Finetuner:
     # ---- Setup helpers
     # --------------------------------------------------------------------------------------
 
+    def _make_train_envs(self) -> EnvGroups:
+        groups = self.ft.env_groups if self.ft.async_envs else 1
+        return EnvGroups(self._make_env, self.ft.n_envs, groups)
+
     def _make_env(self, n_envs: int):
         make_one = functools.partial(self.env_cfg.make_single_env, self.task)
         cfg = self.policy.config
         return make_chunk_vector_env(
-            make_one, n_envs, cfg.n_obs_steps, cfg.n_action_steps, self.ft.async_envs
+            make_one,
+            n_envs,
+            cfg.n_obs_steps,
+            cfg.n_action_steps,
+            self.ft.async_envs,
+            preload=getattr(self.env_cfg, "worker_modules", ()),
         )
 
     def _pretrain_batches(self):
@@ -245,10 +267,8 @@ class Finetuner:
                         f"{self.ft.max_env_restarts}); last error: {e}"
                     ) from e
                 logger.warning(f"env worker failure ({e}); restarting the envs and redoing the rollout")
-                with contextlib.suppress(Exception):  # the workers may already be gone
-                    self.train_env.close(terminate=True)
-                self.train_env.closed = True  # nothing left to close when it is garbage-collected
-                self.train_env = self._make_env(self.ft.n_envs)
+                self.train_env.close(terminate=True)  # the workers may already be gone
+                self.train_env = self._make_train_envs()
                 set_rng_state(rng)
 
     def add_successes(self, storage: RolloutStorage) -> None:
@@ -454,7 +474,8 @@ class Finetuner:
             self.seed_env_steps += int(steps)
         else:
             advantages, returns, values = self.advantages(self.storage)  # ---- advantage
-            row.update(self.update(self.storage, advantages, returns))  # ---- update
+            with update_threads(self.ft.update_threads):
+                row.update(self.update(self.storage, advantages, returns))  # ---- update
             if values is not None:
                 row["explained_variance"] = obj.explained_variance(values.flatten(), returns.flatten())
             self.env_steps += int(steps)

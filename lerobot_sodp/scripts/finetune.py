@@ -5,12 +5,15 @@
         --policy.device=cpu --output_dir=outputs/ft_reach
 
 Distributed (each process its own envs, gradients all-reduced through accelerate's process group):
+    accelerate launch --multi_gpu --num_processes=2 -m lerobot_sodp.scripts.finetune <same flags>
     torchrun --nproc_per_node=2 -m lerobot_sodp.scripts.finetune <same flags>
-(`accelerate launch --num_processes=2 --cpu` starts a single process in accelerate 1.x: `--cpu` selects its
-one-process launcher.)
+Both work on a CPU-only machine (gloo). `accelerate launch --cpu --num_processes=2` does not: in accelerate
+1.x `--cpu` selects its one-process launcher (several CPU processes need MPI there), so one process runs; the
+CLI says so in a warning.
 """
 
 import logging
+import os
 import tempfile
 from pathlib import Path
 
@@ -42,11 +45,28 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
         return hub.push_folder(folder, cfg.repo_id, private=cfg.private)
 
 
+def single_process_cpu_launch_warning(world_size: int) -> str | None:
+    """The warning for `accelerate launch --cpu --num_processes>1`, which starts one process only (it sets
+    MASTER_ADDR for the processes it never starts)."""
+    use_cpu = os.environ.get("ACCELERATE_USE_CPU", "").lower() in ("1", "true", "yes")
+    if world_size == 1 and use_cpu and "MASTER_ADDR" in os.environ and "WORLD_SIZE" not in os.environ:
+        return (
+            "accelerate launch --cpu started ONE process (accelerate's --cpu launcher does not start several "
+            "without MPI). For N processes on CPU run `accelerate launch --multi_gpu --num_processes=N -m "
+            "lerobot_sodp.scripts.finetune ...` or `torchrun --nproc_per_node=N -m "
+            "lerobot_sodp.scripts.finetune ...`; without GPUs they run on the CPU."
+        )
+    return None
+
+
 @parser.wrap()
 def finetune(cfg: FinetunePipelineConfig) -> Path | None:
     from lerobot_sodp.finetune.trainer import Finetuner
 
     trainer = Finetuner(cfg)
+    warning = single_process_cpu_launch_warning(trainer.world)
+    if warning:
+        logging.warning(warning)
     try:
         path = trainer.run()
     finally:
