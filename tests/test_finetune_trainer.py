@@ -266,3 +266,30 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     assert (first["phase"], first["iteration"], first["env_steps"]) == ("pretrained", "0", "0")
     assert 0.0 <= float(first["eval_success_rate"]) <= 1.0 and first["eval_return"] != ""
     assert last["phase"] == "train" and last["eval_success_rate"] != ""  # and the final evaluation
+
+
+def test_pipelined_env_groups_fill_the_same_slots_as_one_group(pretrained, tmp_path):
+    """The toy env's observations depend only on its seed (success_distance=0: no early ends), so a rollout
+    split into pipelined groups must store exactly the observations of an unsplit one, env by env."""
+    stored = {}
+    for groups in (1, 2):
+        cfg = make_cfg(
+            pretrained, tmp_path / f"g{groups}", n_envs=3, async_envs=True, env_groups=groups,
+            env_kwargs={"success_distance": 0.0},
+        )  # fmt: skip
+        trainer = Finetuner(cfg)
+        try:
+            envs = trainer.train_env
+            assert [s.stop - s.start for s in envs.slices] == ([3] if groups == 1 else [2, 1])
+            assert [v.num_envs for v in envs.groups] == [s.stop - s.start for s in envs.slices]
+            trainer.rollout()
+            st = trainer.storage
+            stored[groups] = (st.obs["observation.state"].clone(), st.next_obs["observation.state"].clone())
+            # every env executed every chunk of its 8-step episode and ended it at the last chunk
+            assert st.env_steps.tolist() == [[4, 4, 4], [4, 4, 4]]
+            assert st.dones.tolist() == [[False] * 3, [True] * 3]
+        finally:
+            trainer.close()
+    for a, b in zip(stored[1], stored[2], strict=True):
+        assert torch.equal(a, b)
+    assert not torch.equal(stored[1][0][:, 0], stored[1][0][:, 1])  # envs differ: the check has teeth
