@@ -23,7 +23,7 @@ def rp():
     return module
 
 
-ALL_TABLES = "main,transfer,forgetting,quality,lambda"
+ALL_TABLES = "main,transfer,forgetting,quality,lambda,adroit"
 
 
 @pytest.mark.parametrize("preset", ["smoke", "cpu-small", "gpu"])
@@ -56,6 +56,14 @@ def test_dry_run_prints_every_command_and_writes_nothing(rp, preset, tmp_path, c
         assert "--finetune.pretrain_dataset.repo_id=local/multi_first0.5" in s.cmd
     # lambda = 1 is the main table's bc run, not a second one
     assert not any("bc_lam1_" in name for name in plan.steps)
+    # Adroit: point-cloud SAC -> DP3 zarr first 30% -> the point-cloud config -> fine-tune and eval on adroit
+    for task in p.adroit_tasks:
+        assert f"--env.type=adroit --env.task={task}" in text
+        assert f"--format=dp3_zarr --input={out / 'work' / 'steps'}" in text
+        (run,) = plan.find(kind="finetune", planner=f"adroit-{task}", seed=p.seeds[0])
+        assert "--env.type=adroit" in run.cmd
+        assert f"--finetune.total_env_steps={p.adroit_ft_env_steps}" in run.cmd
+    assert "--select=first:0.3" in text and "policies/sodp_adroit_pointcloud.json" in text
 
 
 def test_cpu_small_main_plan_counts(rp, tmp_path):
@@ -245,8 +253,13 @@ def test_report_from_finished_steps(rp, tmp_path):
     assert f"| SODP from the single-task planner (`reg=bc`) | {single_bc:.1f} | {single_bc:.1f} |" in text
     assert "**multi-task > single-task pre-training (after SODP fine-tuning): " in text
     titles = ("## Main table", "## Does the paper's ordering hold", "## Forgetting", "## Data quality")
-    for title in (*titles, "## Lambda", "## Transfer", "## Learning curves", "## Data"):
+    for title in (*titles, "## Lambda", "## Transfer", "## Adroit with point clouds", "## Learning curves"):
         assert title in text
+    door_pre = written["eval_pretrain_adroit-door_first0.3_s50__door"]["door"]["pc_success"]
+    door_ft = written["eval_ft_door_adroit-door_bc_seed0__door"]["door"]["pc_success"]
+    assert f"| pre-trained point-cloud planner | {door_pre:.1f} | {door_pre:.1f} |" in text
+    assert f"| SODP fine-tuned (`reg=bc`) | {door_ft:.1f} | {door_ft:.1f} |" in text
+    assert "**SODP > the pre-trained planner on Adroit: " in text
     assert "**bc > pretrain: " in text and "**bc > kl: not measured**" in text
     # 4 episodes per buffer, the halves 2 each
     assert "| reach-v3 | 4 ep, 2,000 tr," in text and "| 2 ep, 1,000 tr," in text

@@ -18,9 +18,12 @@ from reproduce_lib.steps import Step, step_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
-TABLES = ("main", "transfer", "forgetting", "quality", "lambda")
+TABLES = ("main", "transfer", "forgetting", "quality", "lambda", "adroit")
 MAIN_SELECT = "first:0.5"
 NEAR_OPTIMAL = "last:0.5"
+# SODP.md §1: on Adroit the planner pre-trains on the first 30% of an RL agent's experience per task.
+ADROIT_SELECT = "first:0.3"
+ADROIT_CONFIG = "policies/sodp_adroit_pointcloud.json"
 
 
 def _sel(select: str) -> str:
@@ -44,6 +47,7 @@ class Planner:
     tasks: tuple[str, ...]
     select: str
     steps: int
+    env_type: str = "metaworld_state"
 
 
 @dataclass
@@ -129,17 +133,30 @@ class Plan:
 
     # ---- (3) pre-training
     def planner(self, tasks: tuple[str, ...], select: str, steps: int) -> Planner:
-        data_step, root, repo_id = self.dataset(tasks, select)
         label = ("multi" if len(tasks) > 1 else f"single-{tasks[0]}") + (
             "" if select == MAIN_SELECT else f"-{_sel(select)}"
         )
         if label in self.planners:
             return self.planners[label]
+        data = self.dataset(tasks, select)
+        return self._pretrain(label, data, tasks, select, steps, self.preset.config_path, "metaworld_state")
+
+    def _pretrain(
+        self,
+        label: str,
+        data: tuple[str, Path, str],
+        tasks: tuple[str, ...],
+        select: str,
+        steps: int,
+        config_path: str,
+        env_type: str,
+    ) -> Planner:
+        data_step, root, repo_id = data
         name = f"pretrain_{data_step.removeprefix('data_')}_s{steps}"
         p = self.preset
         cmd = [
             str(BIN / "lerobot-train"),
-            f"--config_path={REPO_ROOT / p.config_path}",
+            f"--config_path={REPO_ROOT / config_path}",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",
             f"--policy.device={p.device}",
@@ -154,9 +171,47 @@ class Plan:
         meta = {"kind": "pretrain", "label": label, "steps": steps}
         self.add(Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta))
         ckpt = self.out(name) / "checkpoints" / "last" / "pretrained_model"
-        planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps)
+        planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps, env_type)
         self.planners[label] = planner
         return planner
+
+    # ---- Adroit (point clouds): SAC that records point clouds, DP3 zarr conversion, the point-cloud planner
+    def adroit_planner(self, task: str) -> Planner:
+        p = self.preset
+        label = f"adroit-{task}"
+        if label in self.planners:
+            return self.planners[label]
+        sac = f"sac_adroit-{task}_n{p.adroit_sac_steps}_seed{p.collect_seed}"
+        cmd = [
+            str(BIN / "lerobot-sodp-collect"),
+            "--behavior=sac",
+            f"--sac.steps={p.adroit_sac_steps}",
+            "--env.type=adroit",
+            f"--env.task={task}",
+            f"--seed={p.collect_seed}",
+            f"--output_dir={self.out(sac)}",
+            "--progress=false",
+        ]
+        meta = {"kind": "collect_adroit", "task": task, "steps": p.adroit_sac_steps, "seed": p.collect_seed}
+        self.add(Step(sac, cmd, env=self.env(), meta=meta))
+        data = f"data_{label}_{_sel(ADROIT_SELECT)}"
+        repo_id = f"local/{label}"
+        cmd = [
+            str(BIN / "lerobot-sodp-convert"),
+            "--format=dp3_zarr",
+            f"--input={self.out(sac) / f'{task}.zarr'}",
+            f"--task={task}",
+            f"--select={ADROIT_SELECT}",
+            f"--repo_id={repo_id}",
+            f"--root={self.out(data)}",
+            "--progress=false",
+        ]
+        meta = {"kind": "data", "tasks": (task,), "select": ADROIT_SELECT}
+        self.add(Step(data, cmd, deps=(sac,), env=self.env(), meta=meta))
+        return self._pretrain(
+            label, (data, self.out(data), repo_id), (task,), ADROIT_SELECT, p.adroit_pretrain_steps,
+            ADROIT_CONFIG, "adroit",
+        )  # fmt: skip
 
     # ---- (4) fine-tuning
     def finetune(self, planner: Planner, task: str, variant: str, seed: int) -> str:
@@ -181,13 +236,14 @@ class Plan:
             ]
         if p.ft_n_init_episodes is not None:
             flags.append(f"--finetune.n_init_episodes={p.ft_n_init_episodes}")
+        adroit = planner.env_type == "adroit"
         cmd = [
             str(BIN / "lerobot-sodp-finetune"),
             f"--policy.path={planner.ckpt}",
-            "--env.type=metaworld_state",
+            f"--env.type={planner.env_type}",
             f"--env.task={task}",
             f"--finetune.n_envs={p.n_envs}",
-            f"--finetune.total_env_steps={p.ft_total_env_steps_flag}",
+            f"--finetune.total_env_steps={p.adroit_ft_env_steps if adroit else p.ft_total_env_steps_flag}",
             *flags,
             f"--finetune.n_eval_episodes={p.ft_eval_episodes}",
             f"--finetune.eval_freq={p.ft_eval_freq}",
@@ -205,6 +261,7 @@ class Plan:
             "variant": variant,
             "bc_weight": weight,
             "seed": seed,
+            "env_type": planner.env_type,
         }
         return self.add(Step(name, cmd, deps=deps, env=self.env(), meta=meta))
 
@@ -212,14 +269,21 @@ class Plan:
         return self.out(name) / "checkpoints" / "last" / "pretrained_model"
 
     # ---- (5) evaluation
-    def evaluate(self, model_step: str, ckpt: Path, tasks: tuple[str, ...], label: str) -> str:
+    def evaluate(
+        self,
+        model_step: str,
+        ckpt: Path,
+        tasks: tuple[str, ...],
+        label: str,
+        env_type: str = "metaworld_state",
+    ) -> str:
         """lerobot-eval of one checkpoint on one or more tasks (one task group each in eval_info.json)."""
         p = self.preset
         name = f"eval_{model_step}__{label}"
         cmd = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={ckpt}",
-            "--env.type=metaworld_state",
+            f"--env.type={env_type}",
             f"--env.task={','.join(tasks)}",
             f"--eval.n_episodes={p.eval_episodes}",
             f"--eval.batch_size={p.eval_episodes}",
@@ -314,6 +378,12 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
             for seed in p.seeds:
                 for task in p.transfer_tasks:
                     plan.finetune(planner, task, "bc", seed)
+    if "adroit" in tables:
+        for task in p.adroit_tasks:
+            planner = plan.adroit_planner(task)
+            plan.evaluate(planner.step, planner.ckpt, (task,), task, env_type="adroit")
+            for seed in p.seeds:
+                plan.finetune(planner, task, "bc", seed)
     # SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)
     for seed in p.seeds:
         for task in p.finetune_tasks:
@@ -321,7 +391,8 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
 
     # (5) evaluation of every fine-tuned checkpoint on its task (and on the others for forgetting)
     for s in plan.find(kind="finetune"):
-        plan.evaluate(s.name, plan.ft_ckpt(s.name), (s.meta["task"],), s.meta["task"])
+        task = s.meta["task"]
+        plan.evaluate(s.name, plan.ft_ckpt(s.name), (task,), task, env_type=s.meta["env_type"])
     if "forgetting" in tables:
         for name in main_runs:
             others = tuple(t for t in all_tasks if t != plan.steps[name].meta["task"])

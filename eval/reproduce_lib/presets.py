@@ -79,6 +79,12 @@ class Preset:
     lambdas: tuple[float, ...] = (0.1, 0.5, 1.0, 3.0)
     lambda_task: str | None = None  # None = finetune_tasks[0]
     transfer_tasks: tuple[str, ...] = ("drawer-open-v3", "plate-slide-side-v3")
+    # Adroit table (point clouds, SODP vs the pre-trained planner): tasks, SAC steps per task (the first 30%
+    # of the buffer is the pre-training data), lerobot-train steps, fine-tune env steps per run.
+    adroit_tasks: tuple[str, ...] = ("door", "hammer", "pen")
+    adroit_sac_steps: int = 30_000
+    adroit_pretrain_steps: int = 3000
+    adroit_ft_env_steps: int = 24_000
     # Extra flags passed to every lerobot-sodp-finetune / lerobot-train run.
     extra_finetune_args: tuple[str, ...] = ()
     extra_train_args: tuple[str, ...] = ()
@@ -138,6 +144,10 @@ class Smoke(Preset):
     quality_selections: tuple[str, ...] = ("first:0.1",)
     lambdas: tuple[float, ...] = (0.5, 1.0)
     transfer_tasks: tuple[str, ...] = ("drawer-open-v3",)
+    adroit_tasks: tuple[str, ...] = ("door",)
+    adroit_sac_steps: int = 1000  # 5 episodes: the first 30% is one
+    adroit_pretrain_steps: int = 50
+    adroit_ft_env_steps: int = 800  # 2 iterations of 2 envs x 200 steps
 
 
 @dataclass(frozen=True)
@@ -163,7 +173,10 @@ class CpuSmall(Preset):
     Total ~167 core-minutes = ~84 min on 2 cores perfectly packed, ~100 min with scheduling gaps
     (lerobot-train takes both cores; the two fine-tunes of a pair rarely end together). Extra tables are not
     in that budget: forgetting adds 30 lerobot-evals on 3 tasks (~30 core-min), lambda 6 fine-tune runs +
-    evals (~15), quality 3 pre-trainings + 18 fine-tunes + evals (~95), transfer 8 fine-tunes + evals (~20).
+    evals (~15), quality 3 pre-trainings + 18 fine-tunes + evals (~95), transfer 8 fine-tunes + evals (~20),
+    adroit (estimated, not run) 3 point-cloud SAC runs + 3 UNet pre-trainings + 6 fine-tunes + evals (~110).
+    The SODP runs from the single-task planners (multi vs single after fine-tuning) add 6 fine-tunes + evals
+    (~15).
     """
 
     name: str = "cpu-small"
@@ -207,6 +220,9 @@ class Gpu(Preset):
     train_slots: int = 4
     lambda_task: str | None = "button-press-topdown-v3"
     transfer_tasks: tuple[str, ...] = ("plate-slide-side-v3", "handle-pull-side-v3", "basketball-v3")
+    adroit_sac_steps: int = 200_000
+    adroit_pretrain_steps: int = 100_000
+    adroit_ft_env_steps: int = 100_000
 
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), Gpu())}

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from reproduce_lib.plan import MAIN_SELECT, NEAR_OPTIMAL, REPO_ROOT, Plan, _lam
+from reproduce_lib.plan import ADROIT_CONFIG, ADROIT_SELECT, MAIN_SELECT, NEAR_OPTIMAL, REPO_ROOT, Plan, _lam
 from reproduce_lib.steps import read_done
 
 NAMES = {
@@ -441,6 +441,8 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
         lines += _lambda(plan, extra)
     if "transfer" in plan.tables:
         lines += _transfer(plan, extra)
+    if "adroit" in plan.tables:
+        lines += _adroit(plan, extra)
 
     # curves and CSVs
     pngs = plot_curves(plan, results_dir, main)
@@ -558,7 +560,8 @@ def _quality(plan: Plan, extra: dict) -> list[str]:
             else "-"
         )
         pre = {t: plan.success(planner.step, t) for t in tasks}
-        ft = finetune_numbers(plan, planner=label, variant="bc")
+        runs = finetune_numbers(plan, planner=label, variant="bc")  # "multi" also has the transfer runs
+        ft = {t: v for t, v in runs.items() if t in tasks}
         data[sel] = {"pretrained": pre, "finetuned_bc": ft}
         rows.append(
             [f"`{sel}`" + (" (near-optimal)" if sel == NEAR_OPTIMAL else ""), share]
@@ -594,7 +597,8 @@ def _transfer(plan: Plan, extra: dict) -> list[str]:
     for label in ("multi", source):
         planner = plan.planners[label]
         zero = {t: plan.success(planner.step, t) for t in tasks}
-        ft = finetune_numbers(plan, planner=label, variant="bc")
+        runs = finetune_numbers(plan, planner=label, variant="bc")  # also has the main table's tasks
+        ft = {t: v for t, v in runs.items() if t in tasks}
         data[label] = {"zero_shot": zero, "finetuned_bc": ft}
         name = "multi-task planner" if label == "multi" else f"single-task planner ({p.finetune_tasks[0]})"
         rows.append(
@@ -612,6 +616,39 @@ def _transfer(plan: Plan, extra: dict) -> list[str]:
         "## Transfer to tasks outside the pre-training data",
         "",
         md_table(["planner"] + tasks, rows),
+        "",
+        f"- {verdict.text}",
+        "",
+    ]
+
+
+def _adroit(plan: Plan, extra: dict) -> list[str]:
+    p = plan.preset
+    tasks = list(p.adroit_tasks)
+    pre: Numbers = {}
+    ft: Numbers = {}
+    for t in tasks:
+        planner = plan.planners[f"adroit-{t}"]
+        v = plan.success(planner.step, t)
+        if v is not None:
+            pre[t] = [v]
+        runs = finetune_numbers(plan, planner=planner.label, variant="bc", task=t)
+        if runs.get(t):
+            ft[t] = runs[t]
+    extra["adroit"] = {"pretrained": pre, "finetuned_bc": ft}
+    rows = [
+        [name] + [fmt_cell(nums.get(t)) for t in tasks] + [_mean_over_tasks(nums, tasks)]
+        for name, nums in (("pre-trained point-cloud planner", pre), ("SODP fine-tuned (`reg=bc`)", ft))
+    ]
+    verdict = compare("SODP > the pre-trained planner on Adroit", ft, pre, p.eval_episodes)
+    return [
+        "## Adroit with point clouds: SODP vs the pre-trained planner",
+        "",
+        f"Per task: SAC for {p.adroit_sac_steps:,} steps recording point clouds, the first 30% of its "
+        f"buffer (`{ADROIT_SELECT}`) as pre-training data, {p.adroit_pretrain_steps:,} lerobot-train steps "
+        f"of `{ADROIT_CONFIG}`, then {p.adroit_ft_env_steps:,} fine-tune env steps per seed.",
+        "",
+        md_table(["method"] + tasks + ["mean"], rows),
         "",
         f"- {verdict.text}",
         "",
