@@ -1,5 +1,6 @@
 """lerobot-sodp-collect: SAC buffers that the converter reads, and datasets recorded by behaviours."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +15,13 @@ from lerobot_sodp.scripts import convert as convert_script
 BIN = Path(sys.executable).parent
 
 
-def run(tool: str, *args: str) -> subprocess.CompletedProcess:
+def run(tool: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     res = subprocess.run(
-        [str(BIN / tool), "--progress=false", *args], capture_output=True, text=True, timeout=300
+        [str(BIN / tool), "--progress=false", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, **(env or {})},
     )
     assert res.returncode == 0, res.stderr[-3000:]
     return res
@@ -24,6 +29,8 @@ def run(tool: str, *args: str) -> subprocess.CompletedProcess:
 
 def test_sac_buffer_to_dataset_with_first_half(tmp_path):
     out = tmp_path / "sac"
+    scratch = tmp_path / "tmpdir"
+    scratch.mkdir()
     run(
         "lerobot-sodp-collect",
         "--behavior=sac",
@@ -34,7 +41,9 @@ def test_sac_buffer_to_dataset_with_first_half(tmp_path):
         "--sac.batch_size=64",
         "--sac.net_arch=[64,64]",
         "--sac.save_sb3_buffer=true",
+        env={"TMPDIR": str(scratch)},
     )
+    assert list(scratch.iterdir()) == []  # no SB3-<date> log folder left in the temp dir
     assert sorted(p.name for p in out.iterdir()) == [
         "reach-v3.npz",
         "reach-v3_replay_buffer.pkl",

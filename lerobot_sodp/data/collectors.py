@@ -231,6 +231,7 @@ def train_sac(
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
 
     out_dir = Path(out_dir)
     targets = [out_dir / f"{task}.npz", out_dir / f"{task}_sac.zip"]
@@ -269,6 +270,8 @@ def train_sac(
         def _on_training_end(self) -> None:
             self.bar.close()
 
+    # No log outputs: SB3's default logger would create an empty SB3-<date> folder in /tmp on every run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=steps, callback=_Bar())
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f".{task}.tmp-{uuid.uuid4().hex[:8]}"
