@@ -10,6 +10,7 @@ from helpers import run_cli, sodp_train_args
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.constants import OBS_POINTCLOUD, OBS_STATE
+from lerobot_sodp.finetune.metrics import read_metrics
 
 ADROIT_POLICY = ["--policy.n_obs_steps=2", "--policy.horizon=4", "--policy.n_action_steps=3"]
 
@@ -75,6 +76,23 @@ def test_collect_train_eval_on_adroit_point_clouds(tmp_path):
     info = _eval(model, tmp_path / "E", ["--env.episode_length=12"])
     assert info["per_group"]["door"]["n_episodes"] == 1
     assert len(info["per_task"][0]["metrics"]["sum_rewards"]) == 1
+
+    # SODP fine-tuning on the point-cloud env (async workers, pipelined groups), then lerobot-eval again
+    res = run_cli(
+        [
+            "lerobot-sodp-finetune", f"--policy.path={model}", "--env.type=adroit", "--env.task=door",
+            "--env.episode_length=12", "--finetune.n_envs=2", "--finetune.total_env_steps=24",
+            "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
+            "--finetune.torch_threads=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'FT'}",
+        ]
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = read_metrics(tmp_path / "FT" / "metrics.csv")
+    assert [r["phase"] for r in rows] == ["pretrained", "seed", "train"]
+    assert int(rows[-1]["env_steps"]) == 24 and rows[-1]["loss_ppo"] != ""
+    tuned = tmp_path / "FT" / "checkpoints" / "last" / "pretrained_model"
+    info = _eval(tuned, tmp_path / "E2", ["--env.episode_length=12"])
+    assert info["per_group"]["door"]["n_episodes"] == 1
 
 
 @pytest.mark.slow
