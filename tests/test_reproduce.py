@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -153,6 +154,34 @@ def test_cache_skips_finished_steps_and_redoes_partial_ones(rp, tmp_path):
     status = rp.run_steps(steps, work, slots=2, dry_run=True, log=logs.append)
     assert status == {"a": "cached", "b": "cached", "c": "dry_run", "d": "dry_run"}
     assert sorted(counter.read_text().split()) == ["a", "a", "b", "b", "b", "c", "c"]
+
+
+def test_sigterm_stops_the_running_steps_instead_of_orphaning_them(tmp_path):
+    """The orchestrator in its own process gets SIGTERM while a step sleeps: the step's process ends too,
+    and no done.json is written."""
+    import signal
+    import subprocess
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    sleeper = f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+    driver = (
+        f"import sys; sys.path.insert(0, {str(REPO_ROOT / 'eval')!r}); "
+        "from reproduce_lib.steps import Step, run_steps; "
+        f"run_steps([Step('s', {_py(sleeper)!r})], {str(tmp_path / 'work')!r}, 1, log=print, poll_s=0.05)"
+    )
+    orchestrator = subprocess.Popen(_py(driver), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and orchestrator.poll() is None, orchestrator.communicate()[0]
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    orchestrator.send_signal(signal.SIGTERM)
+    out, _ = orchestrator.communicate(timeout=60)
+    assert orchestrator.returncode != 0 and "[interrupted] stopping s" in out
+    with pytest.raises(ProcessLookupError):  # the step's process is gone (reaped by the orchestrator)
+        os.kill(child, 0)
+    assert not (tmp_path / "work" / "steps" / "s" / "done.json").exists()
 
 
 def test_run_steps_rejects_bad_graphs(rp, tmp_path):

@@ -15,7 +15,9 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -141,6 +143,10 @@ def run_steps(
     pending = list(steps)
     running: dict[str, tuple[subprocess.Popen, float, object, Step]] = {}
     ok = ("cached", "done")
+    previous_sigterm = None
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a job scheduler, `kill`) stops the running steps like Ctrl-C instead of orphaning them
+        previous_sigterm = signal.signal(signal.SIGTERM, _interrupt)
     try:
         while pending or running:
             free = slots - sum(min(r[3].slots, slots) for r in running.values())
@@ -213,4 +219,11 @@ def run_steps(
                 proc.kill()
             fh.close()
         raise
+    finally:
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
     return status
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
