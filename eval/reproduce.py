@@ -23,6 +23,7 @@ Presets and their budgets: `eval/reproduce_lib/presets.py`.
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import sys
@@ -46,6 +47,7 @@ __all__ = [
     "Verdict",
     "build_plan",
     "compare",
+    "hold_work_lock",
     "main",
     "ordering_verdicts",
     "read_done",
@@ -53,6 +55,22 @@ __all__ = [
     "step_dir",
     "write_report",
 ]
+
+
+def hold_work_lock(work: Path):
+    """An exclusive lock on `work`: a second invocation on the same folder would delete the folders of steps
+    the first one is still running (unfinished steps are redone from scratch)."""
+    work.mkdir(parents=True, exist_ok=True)
+    fh = open(work / ".lock", "w")  # noqa: SIM115 (kept open: the lock lives as long as the process)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise SystemExit(
+            f"reproduce.py: another eval/reproduce.py is running on {work} (it holds {work / '.lock'}); "
+            "wait for it or stop it (Ctrl-C / kill: it stops its steps) before starting again."
+        ) from None
+    return fh
 
 
 def parse_tables(spec: str) -> tuple[str, ...]:
@@ -95,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = json.loads(last_run.read_text())["elapsed_s"] if last_run.exists() else 0.0
     else:
         os.environ.setdefault("MUJOCO_GL", "egl")
+        lock = hold_work_lock(work)  # noqa: F841 (held until the process exits)
         status = run_steps(steps, work, slots, cwd=REPO_ROOT)
         elapsed = time.time() - start
         last_run.write_text(json.dumps({"elapsed_s": round(elapsed, 1), "tables": list(tables)}) + "\n")

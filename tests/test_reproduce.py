@@ -71,11 +71,11 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     p = rp.PRESETS["cpu-small"]
     plan = rp.build_plan(p, ("main",), tmp_path / "work")
     kinds = {k: len(plan.find(kind=k)) for k in ("sac", "data", "pretrain", "finetune", "eval")}
-    # SAC: 4 data runs + seed 1 baselines on the 3 fine-tune tasks (seed 0's baseline is the data run)
+    # SAC: the 4 data runs; the baseline is seed 0 only, which is the data run
     assert p.ft_env_steps == p.sac_steps == 24_000
     # fine-tunes: 3 tasks x 5 variants x 2 seeds from the multi-task planner + 3 x 2 SODP runs from the
     # single-task planners
-    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 30 + 6, "eval": 1 + 3 + 36 + 6}
+    assert kinds == {"sac": 4, "data": 5, "pretrain": 4, "finetune": 30 + 6, "eval": 1 + 3 + 36 + 3}
     single = plan.planners["single-reach-v3"]
     assert plan.steps["ft_reach-v3_single-reach-v3_bc_seed1"].deps == (single.step,)
     # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
@@ -182,6 +182,18 @@ def test_sigterm_stops_the_running_steps_instead_of_orphaning_them(tmp_path):
     with pytest.raises(ProcessLookupError):  # the step's process is gone (reaped by the orchestrator)
         os.kill(child, 0)
     assert not (tmp_path / "work" / "steps" / "s" / "done.json").exists()
+
+
+def test_a_second_invocation_on_the_same_work_folder_is_refused(rp, tmp_path):
+    work = tmp_path / "results" / "work"
+    held = rp.hold_work_lock(work)
+    try:
+        with pytest.raises(SystemExit, match="another eval/reproduce.py is running on"):
+            rp.main(["--preset=smoke", f"--results_dir={tmp_path / 'results'}"])
+    finally:
+        held.close()
+    again = rp.hold_work_lock(work)  # released with its file: the next invocation may run
+    again.close()
 
 
 def test_run_steps_rejects_bad_graphs(rp, tmp_path):

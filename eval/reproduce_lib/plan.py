@@ -385,7 +385,7 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
             for seed in p.seeds:
                 plan.finetune(planner, task, "bc", seed)
     # SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)
-    for seed in p.seeds:
+    for seed in p.baseline_seeds:
         for task in p.finetune_tasks:
             plan.evaluate_sac(plan.sac(task, p.ft_env_steps, seed), task)
 

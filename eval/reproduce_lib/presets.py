@@ -44,6 +44,8 @@ class Preset:
     ft_iterations: int
     # Seeds of every fine-tune run and of the SAC-from-scratch baseline.
     seeds: tuple[int, ...] = (0, 1)
+    # Seeds of the SAC-from-scratch baseline only (None = seeds).
+    sac_baseline_seeds: tuple[int, ...] | None = None
     # Fine-tune variants of the main table (keys of VARIANTS).
     variants: tuple[str, ...] = tuple(VARIANTS)
     # Also fine-tune (reg=bc) each single-task planner on its task: multi- vs single-task after fine-tuning.
@@ -113,6 +115,10 @@ class Preset:
         iteration counts a few steps fewer than n_envs * 500 when episodes end mid-chunk on success; with the
         plain budget one extra iteration would run."""
         return self.ft_env_steps - self.n_envs * EPISODE_LENGTH // 8
+
+    @property
+    def baseline_seeds(self) -> tuple[int, ...]:
+        return self.seeds if self.sac_baseline_seeds is None else self.sac_baseline_seeds
 
     @property
     def lambda_on(self) -> str:
@@ -186,6 +192,9 @@ class CpuSmall(Preset):
     pretrain_steps: int = 5000
     single_task_steps: int = 2500
     ft_iterations: int = 6
+    # SAC from scratch: seed 0 only, which is the data run itself (a second seed would add ~27 core-minutes,
+    # and its fine-tune-table runs took 2.5-4 min each instead of the ~2 planned: see the report's costs).
+    sac_baseline_seeds: tuple[int, ...] | None = (0,)
 
 
 @dataclass(frozen=True)

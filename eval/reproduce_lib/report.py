@@ -198,7 +198,7 @@ def main_numbers(plan: Plan) -> dict[str, Numbers]:
             table["single_bc"][t] = runs[t]
     table["sac"] = {}
     for s in plan.find(kind="sac", steps=p.ft_env_steps):
-        if s.meta["task"] in p.finetune_tasks and s.meta["seed"] in p.seeds:
+        if s.meta["task"] in p.finetune_tasks and s.meta["seed"] in p.baseline_seeds:
             v = plan.success(s.name, s.meta["task"])
             if v is not None:
                 table["sac"].setdefault(s.meta["task"], []).append(v)
@@ -325,10 +325,10 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
         f"multi-task, {p.single_task_steps:,} steps single-task, batch {p.batch_size}.",
         f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
         f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; SAC from scratch gets the same "
-        f"{p.ft_env_steps:,} env steps"
+        f"{p.ft_env_steps:,} env steps, seeds {', '.join(map(str, p.baseline_seeds))}"
         + (
             f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
-            if p.ft_env_steps == p.sac_steps and p.collect_seed in p.seeds
+            if p.ft_env_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
             else "."
         ),
         f"- Success: `lerobot-eval` (deterministic DDIM), {p.eval_episodes} episodes per checkpoint and "
