@@ -126,3 +126,20 @@ def test_plugin_registers_env_and_policy_for_lerobot():
     from lerobot.policies.factory import get_policy_class
 
     assert get_policy_class("sodp").__name__ == "SODPPolicy"
+
+
+def test_render_frames_off_returns_black_frames_and_keeps_the_episode():
+    """`--env.render_frames=false` (evaluation-only runs): black frames, same observations as rendering."""
+    on = MetaworldStateEnvConfig(task="reach-v3", render_size=16).make_single_env()
+    off = MetaworldStateEnvConfig(task="reach-v3", render_size=16, render_frames=False).make_single_env()
+    try:
+        obs_on, _ = on.reset(seed=3)
+        obs_off, _ = off.reset(seed=3)
+        assert on.render().any() and on.render().shape == (16, 16, 3)
+        frame = off.render()
+        assert frame.shape == (16, 16, 3) and frame.dtype == np.uint8 and not frame.any()
+        for key in obs_on:
+            np.testing.assert_array_equal(obs_on[key], obs_off[key])
+    finally:
+        on.close()
+        off.close()

@@ -289,6 +289,7 @@ class Plan:
             f"--eval.batch_size={p.eval_episodes}",
             "--eval.use_async_envs=false",
             "--env.render_size=64",
+            *(["--env.render_frames=false"] if env_type == "metaworld_state" else []),
             f"--policy.device={p.device}",
             f"--seed={p.eval_seed}",
             f"--output_dir={self.out(name)}",

@@ -86,6 +86,9 @@ class MetaworldStateEnvConfig(EnvConfig):
     render_size: int = 224
     # Shadows and multisampling in render() frames (~8x slower through CPU rendering, Mesa); off by default.
     render_shadows: bool = False
+    # False: render() returns a black frame without rendering. lerobot-eval always records 10 episodes' videos
+    # (10 renders per step, most of a CPU evaluation's time); runs that only need the success rate skip them.
+    render_frames: bool = True
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(METAWORLD_ACTION_DIM,)),
@@ -109,6 +112,7 @@ class MetaworldStateEnvConfig(EnvConfig):
             "camera_name": self.camera_name,
             "render_size": self.render_size,
             "render_shadows": self.render_shadows,
+            "render_frames": self.render_frames,
         }
 
     def task_names(self) -> list[str]:

@@ -36,6 +36,7 @@ class MetaworldStateEnv(gym.Env):
         render_size: int = 224,
         render_mode: str = "rgb_array",
         render_shadows: bool = False,
+        render_frames: bool = True,
     ):
         super().__init__()
         if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
@@ -48,6 +49,7 @@ class MetaworldStateEnv(gym.Env):
         self.camera_name = camera_name
         self.render_size = render_size
         self.render_shadows = render_shadows
+        self.render_frames = render_frames
         self.terminate_on_success = terminate_on_success
         self._max_episode_steps = episode_length
         self.observation_space = spaces.Dict(
@@ -122,6 +124,8 @@ class MetaworldStateEnv(gym.Env):
         return {"agent_pos": self._last_obs.copy()}, float(reward), terminated, truncated, out_info
 
     def render(self) -> np.ndarray:
+        if not self.render_frames:
+            return np.zeros((self.render_size, self.render_size, 3), dtype=np.uint8)
         self._ensure_env()
         frame = self._env.render()
         if self.camera_name == "corner2":  # Meta-World's corner2 camera renders upside down
