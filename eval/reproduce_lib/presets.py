@@ -176,6 +176,10 @@ class CpuSmall(Preset):
     - lerobot-eval, 20 episodes each: 30 fine-tuned, 3 single-task and 1 multi-task (4 task groups) planners,
       ~40 s each = 23; the SAC evaluator, 6 x ~15 s = 2
 
+    Measured (eval/results/cpu-small/report.md): fine-tunes took 2.1-4.7 min each (kl and pretrain the
+    slowest), not ~2; with the SAC baseline cut to seed 0 the run took 118 min wall on a machine that also ran
+    the test suite for part of it.
+
     Total ~167 core-minutes = ~84 min on 2 cores perfectly packed, ~100 min with scheduling gaps
     (lerobot-train takes both cores; the two fine-tunes of a pair rarely end together). Extra tables are not
     in that budget: forgetting adds 30 lerobot-evals on 3 tasks (~30 core-min), lambda 6 fine-tune runs +
