@@ -195,8 +195,9 @@ class EnvGroups:
     """The training envs as `n_groups` vector envs of near-equal size, stepped in turn.
 
     While one group's workers execute their chunks, the learner samples the next group's chunks, so a
-    rollout costs about max(policy, env) rather than their sum when the machine has a core for each
-    (eval/bench_finetune.py). Env i of the rollout is env i - offset of its group.
+    rollout tends to max(policy, env) rather than their sum when the envs leave a core free; on the 2-core
+    dev machine, where 16 env workers fill both cores, it gains 3-7% (eval/README.md). Env i of the rollout
+    is env i - offset of its group.
     """
 
     def __init__(self, make_vec: Callable[[int], gym.vector.VectorEnv], n_envs: int, n_groups: int):
