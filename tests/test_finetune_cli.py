@@ -171,21 +171,29 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
         hub.stage_push_folder(tmp_path / "incomplete", tmp_path / "push2", card)
 
 
+def _accelerate_toy_finetune(
+    launcher: list[str], port: int, pretrained: Path, out: Path, total_env_steps: int, n_init_episodes: int
+):
+    """`accelerate launch <launcher> -m lerobot_sodp.scripts.finetune` on the toy env, 2 sync envs."""
+    return run_cli(
+        [
+            "accelerate", "launch", *launcher, f"--main_process_port={port}",
+            "-m", "lerobot_sodp.scripts.finetune",
+            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
+            "--finetune.n_envs=2", "--finetune.async_envs=false",
+            f"--finetune.total_env_steps={total_env_steps}", f"--finetune.n_init_episodes={n_init_episodes}",
+            "--finetune.minibatch_size=8",
+            "--finetune.n_eval_episodes=2", "--policy.device=cpu", f"--output_dir={out}",
+        ],
+        timeout=240,
+    )  # fmt: skip
+
+
 def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
     """accelerate's multi-process launcher on a CPU-only machine (`--cpu` starts one process only: next
     test)."""
     out = tmp_path / "ft"
-    res = run_cli(
-        [
-            "accelerate", "launch", "--multi_gpu", "--num_processes=2", "--main_process_port=29633",
-            "-m", "lerobot_sodp.scripts.finetune",
-            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
-            "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=64",
-            "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
-            "--policy.device=cpu", f"--output_dir={out}",
-        ],
-        timeout=240,
-    )  # fmt: skip
+    res = _accelerate_toy_finetune(["--multi_gpu", "--num_processes=2"], 29633, pretrained, out, 64, 2)
     assert res.returncode == 0, res.stderr[-3000:]
     state = out / "checkpoints" / "last" / "training_state"
     assert (state / "finetune_state_rank0.pt").is_file() and (state / "finetune_state_rank1.pt").is_file()
@@ -199,17 +207,7 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
 
 def test_accelerate_cpu_launch_runs_one_process_and_says_so(pretrained, tmp_path):
     out = tmp_path / "ft"
-    res = run_cli(
-        [
-            "accelerate", "launch", "--cpu", "--num_processes=2", "--main_process_port=29634",
-            "-m", "lerobot_sodp.scripts.finetune",
-            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
-            "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=32",
-            "--finetune.n_init_episodes=0", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
-            "--policy.device=cpu", f"--output_dir={out}",
-        ],
-        timeout=240,
-    )  # fmt: skip
+    res = _accelerate_toy_finetune(["--cpu", "--num_processes=2"], 29634, pretrained, out, 32, 0)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "accelerate launch --cpu started ONE process" in res.stderr
     assert "--multi_gpu --num_processes=N" in res.stderr

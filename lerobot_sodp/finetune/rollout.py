@@ -151,44 +151,42 @@ def vec_step(vec: gym.vector.VectorEnv, actions: np.ndarray, timeout: float | No
 
 # Split calls (async envs step in their workers between the two; sync envs run everything in the wait call),
 # each failure reported as EnvWorkerError so that the trainer restarts the workers.
-def vec_reset_async(vec: gym.vector.VectorEnv, seeds: list[int]) -> None:
+@contextlib.contextmanager
+def _as_worker_error(call: str):
     try:
+        yield
+    except Exception as e:
+        raise EnvWorkerError(f"env {call} failed: {type(e).__name__}: {e}") from e
+
+
+def vec_reset_async(vec: gym.vector.VectorEnv, seeds: list[int]) -> None:
+    with _as_worker_error("reset"):
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             vec.reset_async(seed=seeds)
         else:
-            vec._sodp_pending = ("reset", seeds)
-    except Exception as e:
-        raise EnvWorkerError(f"env reset failed: {type(e).__name__}: {e}") from e
+            vec._sodp_pending = seeds
 
 
 def vec_reset_wait(vec: gym.vector.VectorEnv, timeout: float | None):
-    try:
+    with _as_worker_error("reset"):
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             return vec.reset_wait(timeout=timeout)
-        _, seeds = vec.__dict__.pop("_sodp_pending")
-        return vec.reset(seed=seeds)
-    except Exception as e:
-        raise EnvWorkerError(f"env reset failed: {type(e).__name__}: {e}") from e
+        return vec.reset(seed=vec.__dict__.pop("_sodp_pending"))
 
 
 def vec_step_async(vec: gym.vector.VectorEnv, actions: np.ndarray) -> None:
-    try:
+    with _as_worker_error("step"):
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             vec.step_async(actions)
         else:
-            vec._sodp_pending = ("step", actions)
-    except Exception as e:
-        raise EnvWorkerError(f"env step failed: {type(e).__name__}: {e}") from e
+            vec._sodp_pending = actions
 
 
 def vec_step_wait(vec: gym.vector.VectorEnv, timeout: float | None):
-    try:
+    with _as_worker_error("step"):
         if isinstance(vec, gym.vector.AsyncVectorEnv):
             return vec.step_wait(timeout=timeout)
-        _, actions = vec.__dict__.pop("_sodp_pending")
-        return vec.step(actions)
-    except Exception as e:
-        raise EnvWorkerError(f"env step failed: {type(e).__name__}: {e}") from e
+        return vec.step(vec.__dict__.pop("_sodp_pending"))
 
 
 class EnvGroups:
