@@ -189,12 +189,19 @@ def _accelerate_toy_finetune(
     )  # fmt: skip
 
 
-def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
-    """accelerate's multi-process launcher on a CPU-only machine (`--cpu` starts one process only: next
-    test)."""
+@pytest.mark.parametrize(
+    ("launcher", "port"),
+    [(["--cpu", "--num_processes=2"], 29633), (["--multi_gpu", "--num_processes=2"], 29634)],
+    ids=["cpu", "multi_gpu"],
+)
+def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, port):
+    """The issue's `accelerate launch --num_processes=2 --cpu` (accelerate starts one process; the fine-tuner
+    re-runs itself under torch.distributed.run) and accelerate's multi-process launcher, on a CPU machine."""
     out = tmp_path / "ft"
-    res = _accelerate_toy_finetune(["--multi_gpu", "--num_processes=2"], 29633, pretrained, out, 64, 2)
+    res = _accelerate_toy_finetune(launcher, port, pretrained, out, 64, 2)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "started ONE process" not in res.stderr
+    assert "weights identical on 2 processes" in res.stderr + res.stdout  # gradients averaged alike
     state = out / "checkpoints" / "last" / "training_state"
     assert (state / "finetune_state_rank0.pt").is_file() and (state / "finetune_state_rank1.pt").is_file()
     pretrained_row, *rows = read_metrics(out / "metrics.csv")
@@ -203,13 +210,3 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path):
     assert (
         rows[0]["phase"] == "seed" and int(rows[0]["episodes"]) == 4 and int(rows[0]["seed_env_steps"]) == 32
     )
-
-
-def test_accelerate_cpu_launch_runs_one_process_and_says_so(pretrained, tmp_path):
-    out = tmp_path / "ft"
-    res = _accelerate_toy_finetune(["--cpu", "--num_processes=2"], 29634, pretrained, out, 32, 0)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert "accelerate launch --cpu started ONE process" in res.stderr
-    assert "--multi_gpu --num_processes=N" in res.stderr
-    state = out / "checkpoints" / "last" / "training_state"
-    assert (state / "finetune_state_rank0.pt").is_file() and not (state / "finetune_state_rank1.pt").exists()

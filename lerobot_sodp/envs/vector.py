@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import multiprocessing
+import sys
+import types
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
@@ -11,15 +13,43 @@ from gymnasium.vector import AutoresetMode
 _FORKSERVER_PRELOAD: list[str] = []
 
 
+def main_modules() -> list[str]:
+    """The modules the program's main module runs on: the module itself when run with `python -m`, and where
+    the objects of its globals come from.
+
+    Every worker runs the parent's main module again (as `__mp_main__`) before it unpickles its env: for
+    `lerobot-sodp-finetune` (`from lerobot_sodp.scripts.finetune import main`) that imports LeRobot's
+    policies and configs in each worker, ~220 MB private memory each. With these modules in the forkserver
+    the re-run finds them already imported and shared. (The forkserver's own `"__main__"` preload entry
+    does not do this: CPython 3.12 never passes it the main path.)
+    """
+    main = sys.modules.get("__main__")
+    if main is None:
+        return []
+    names = []
+    spec_name = getattr(getattr(main, "__spec__", None), "name", None)
+    if spec_name and spec_name != "__main__" and not spec_name.endswith(".__main__"):
+        names.append(spec_name)
+    for value in list(vars(main).values()):
+        if isinstance(value, types.ModuleType):
+            names.append(value.__name__)
+        elif isinstance(value, (type, types.FunctionType, types.BuiltinFunctionType)):
+            names.append(value.__module__)
+    skip = {"__main__", "__mp_main__", "builtins"}
+    return [n for n in dict.fromkeys(names) if isinstance(n, str) and n not in skip and n in sys.modules]
+
+
 def preload_in_forkserver(modules: Sequence[str]) -> None:
-    """Import `modules` once in the forkserver that async env workers fork from.
+    """Import `modules` (and the program's main module) once in the forkserver that async env workers fork
+    from.
 
     Each worker otherwise imports torch, LeRobot and the simulator itself when it unpickles its env factory:
     ~480 MB private memory per Meta-World worker, ~110 MB when these pages are shared copy-on-write (measured
     with /proc/<pid>/smaps_rollup). Takes effect only before the process's forkserver starts, i.e. at its
     first async env; later calls add nothing to running workers but cost nothing.
     """
-    _FORKSERVER_PRELOAD.extend(m for m in modules if m not in _FORKSERVER_PRELOAD)
+    wanted = [*main_modules(), *modules]
+    _FORKSERVER_PRELOAD.extend(m for m in wanted if m not in _FORKSERVER_PRELOAD)
     multiprocessing.get_context("forkserver").set_forkserver_preload(list(_FORKSERVER_PRELOAD))
 
 

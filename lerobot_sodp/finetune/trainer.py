@@ -423,6 +423,7 @@ class Finetuner:
     def save(self) -> Path | None:
         from accelerate.utils import gather_object
 
+        self._check_processes_agree()
         states = gather_object([self._rank_state()]) if self.world > 1 else [self._rank_state()]
         path = None
         if self.is_main:
@@ -445,6 +446,23 @@ class Finetuner:
             logger.info(f"Checkpoint {path}")
         self.acc.wait_for_everyone()
         return path
+
+    def _check_processes_agree(self) -> None:
+        """Every step applies the same averaged gradient on every process, so all hold the same weights and
+        rank 0's checkpoint stands for all of them; a mismatch fails the run instead of being saved."""
+        if self.world == 1:
+            return
+        with torch.no_grad():
+            digest = torch.stack(
+                [sum(p.double().sum() for p in self.params), sum(p.double().abs().sum() for p in self.params)]
+            )
+        digests = self.acc.gather(digest.to(self.device).unsqueeze(0))  # (world, 2)
+        if not bool((digests == digests[0]).all()):
+            raise RuntimeError(
+                f"the {self.world} processes' weights differ at env step {self.env_steps} "
+                f"(sum, sum|w| per process: {digests.tolist()}); their gradients were not averaged alike"
+            )
+        logger.info(f"weights identical on {self.world} processes at env step {self.env_steps}")
 
     def _sum_over_processes(self, value: float) -> float:
         if self.world == 1:

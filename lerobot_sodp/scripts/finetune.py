@@ -5,15 +5,15 @@
         --policy.device=cpu --output_dir=outputs/ft_reach
 
 Distributed (each process its own envs, gradients all-reduced through accelerate's process group):
+    accelerate launch --cpu --num_processes=2 -m lerobot_sodp.scripts.finetune <same flags>
     accelerate launch --multi_gpu --num_processes=2 -m lerobot_sodp.scripts.finetune <same flags>
     torchrun --nproc_per_node=2 -m lerobot_sodp.scripts.finetune <same flags>
-Both work on a CPU-only machine (gloo). `accelerate launch --cpu --num_processes=2` does not: in accelerate
-1.x `--cpu` selects its one-process launcher (several CPU processes need MPI there), so one process runs; the
-CLI says so in a warning.
+All three run on a CPU-only machine (gloo). accelerate 1.x starts only ONE process for `--cpu` (its multi-CPU
+launch needs MPI); the fine-tuner then re-runs itself under torch.distributed.run with the N processes asked
+for (lerobot_sodp.finetune.launch).
 """
 
 import logging
-import os
 import tempfile
 from pathlib import Path
 
@@ -24,6 +24,7 @@ from lerobot.utils.utils import init_logging
 import lerobot_sodp  # noqa: F401  (registers sodp, metaworld_state, adroit)
 import lerobot_sodp.finetune.toy_env  # noqa: F401  (registers sodp_toy_target)
 from lerobot_sodp.finetune.config import FinetunePipelineConfig
+from lerobot_sodp.finetune.launch import relaunch_cpu_processes, single_process_cpu_launch_warning
 
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
@@ -43,20 +44,6 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         folder = hub.stage_push_folder(pretrained_dir(checkpoint_dir), Path(tmp) / "push", card)
         return hub.push_folder(folder, cfg.repo_id, private=cfg.private)
-
-
-def single_process_cpu_launch_warning(world_size: int) -> str | None:
-    """The warning for `accelerate launch --cpu --num_processes>1`, which starts one process only (it sets
-    MASTER_ADDR for the processes it never starts)."""
-    use_cpu = os.environ.get("ACCELERATE_USE_CPU", "").lower() in ("1", "true", "yes")
-    if world_size == 1 and use_cpu and "MASTER_ADDR" in os.environ and "WORLD_SIZE" not in os.environ:
-        return (
-            "accelerate launch --cpu started ONE process (accelerate's --cpu launcher does not start several "
-            "without MPI). For N processes on CPU run `accelerate launch --multi_gpu --num_processes=N -m "
-            "lerobot_sodp.scripts.finetune ...` or `torchrun --nproc_per_node=N -m "
-            "lerobot_sodp.scripts.finetune ...`; without GPUs they run on the CPU."
-        )
-    return None
 
 
 @parser.wrap()
@@ -82,6 +69,9 @@ def finetune(cfg: FinetunePipelineConfig) -> Path | None:
 
 def main() -> None:
     init_logging()
+    warning = relaunch_cpu_processes()  # returns only when there is nothing to widen (or it cannot be)
+    if warning:
+        logging.warning(warning)
     register_third_party_plugins()
     finetune()
 
