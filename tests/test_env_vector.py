@@ -18,12 +18,15 @@ def fake_main(monkeypatch):
     return main
 
 
-def test_main_modules_are_where_the_main_scripts_globals_come_from(fake_main):
+def test_main_modules_are_where_the_main_scripts_globals_come_from(fake_main, monkeypatch):
     # a console script: `from lerobot_sodp.scripts.finetune import main`, plus `import numpy as np`
     fake_main.__spec__ = None
     fake_main.main = json.dumps
     fake_main.np = np
     fake_main.value = 3  # plain data names no module
+    made = types.ModuleType("made_at_run_time")  # no spec: the forkserver might fail to import it
+    monkeypatch.setitem(sys.modules, "made_at_run_time", made)
+    fake_main.made = made
     assert vector.main_modules() == ["json", "numpy"]
 
 

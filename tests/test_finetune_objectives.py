@@ -176,3 +176,13 @@ def test_log_prob_scale_makes_the_ratio_per_dimension():
     assert summed["clipfrac"] == 1.0 and mean["clipfrac"] == 0.0  # exp(0.1) = 1.105 is inside [0.8, 1.2]
     loss.backward()
     assert new.grad[0].lt(0).all() and new.grad[1].gt(0).all()  # unclipped: gradient follows the advantage
+
+
+def test_bc_with_a_partial_fine_tuned_chain_is_warned_about():
+    from lerobot_sodp.finetune.config import FinetuneConfig, partial_chain_bc_warning
+
+    warning = partial_chain_bc_warning(FinetuneConfig(reg="bc", ft_denoising_steps=2), 10)
+    assert "ft_denoising_steps=2 of 10" in warning and "first 8 denoising steps" in warning
+    assert partial_chain_bc_warning(FinetuneConfig(reg="bc"), 10) is None  # all steps fine-tuned
+    assert partial_chain_bc_warning(FinetuneConfig(reg="bc", ft_denoising_steps=10), 10) is None
+    assert partial_chain_bc_warning(FinetuneConfig(reg="none", ft_denoising_steps=2), 10) is None  # PPO only

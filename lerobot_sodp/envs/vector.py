@@ -36,7 +36,14 @@ def main_modules() -> list[str]:
         elif isinstance(value, (type, types.FunctionType, types.BuiltinFunctionType)):
             names.append(value.__module__)
     skip = {"__main__", "__mp_main__", "builtins"}
-    return [n for n in dict.fromkeys(names) if isinstance(n, str) and n not in skip and n in sys.modules]
+    return [n for n in dict.fromkeys(names) if isinstance(n, str) and n not in skip and _importable(n)]
+
+
+def _importable(name: str) -> bool:
+    """Loaded here through the import system (a module made at run time has no spec and might not import
+    in the forkserver, whose failed preload would take every worker down)."""
+    module = sys.modules.get(name)
+    return module is not None and getattr(module, "__spec__", None) is not None
 
 
 def preload_in_forkserver(modules: Sequence[str]) -> None:

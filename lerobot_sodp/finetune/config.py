@@ -76,6 +76,7 @@ class FinetuneConfig:
     # Per-denoising-step std floor of the sampler during fine-tuning (overrides --policy.chain_min_std).
     min_std: float = 0.1
     # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
+    # A PPO-only speed knob: with reg=bc the BC gains then reach only those K' steps (warned at start).
     ft_denoising_steps: int | None = None
     # Passes over each iteration's rollout batch.
     update_epochs: int = 5
@@ -163,6 +164,21 @@ class FinetuneConfig:
         return self.reg == "bc"
 
 
+def partial_chain_bc_warning(ft: FinetuneConfig, num_inference_steps: int) -> str | None:
+    """BC trains the fine-tuned copy at every noise level, but with K' < all steps the frozen planner still
+    runs the first ones: most of what BC learns never reaches the actions (eval/README.md, drawer-close:
+    +10 points in 100k env steps at K' = 2 of 10 vs +70 with all steps)."""
+    k = ft.ft_denoising_steps
+    if ft.reg == "bc" and k is not None and k < num_inference_steps:
+        return (
+            f"--finetune.reg=bc with --finetune.ft_denoising_steps={k} of {num_inference_steps}: the "
+            f"frozen planner runs the first {num_inference_steps - k} denoising steps, so the BC regulariser "
+            "reaches only the last ones and learns much less (eval/README.md). Leave ft_denoising_steps "
+            "unset for SODP."
+        )
+    return None
+
+
 def resolve_policy_path(path_or_repo: str) -> Path:
     """A local folder as is; otherwise a Hub model id, fetched with snapshot_download (offline: the cache)."""
     local = Path(path_or_repo).expanduser()
@@ -227,6 +243,9 @@ class FinetunePipelineConfig:
             raise ValueError("Give --output_dir=<run folder>.")
         if self.push_to_hub and not self.repo_id:
             raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
+        warning = partial_chain_bc_warning(self.finetune, self.policy.num_inference_steps)
+        if warning:
+            logger.warning(warning)
         out = Path(self.output_dir)
         if self.resume:
             if not (out / "checkpoints" / "last").exists():
