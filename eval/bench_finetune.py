@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--n_envs", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1, help="measure raw and fine-tune this many times")
+    ap.add_argument("--device", default="cpu", help="learner device (cuda: sampler and update on a GPU)")
     ap.add_argument("--torch_threads", type=int, default=1)
     ap.add_argument("--ft_denoising_steps", type=int, default=None, help="None = the fine-tuner's default")
     ap.add_argument("--update_epochs", type=int, default=None, help="None = the fine-tuner's default")
@@ -78,7 +79,7 @@ def main() -> None:
     from lerobot_sodp.finetune.trainer import Finetuner
 
     torch.set_num_threads(args.torch_threads)
-    policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=["--device=cpu"])
+    policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=[f"--device={args.device}"])
     policy.pretrained_path = Path(args.policy_path)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = FinetunePipelineConfig(
@@ -110,7 +111,7 @@ def main() -> None:
         finally:
             trainer.close()
     print(
-        f"task={args.task} n_envs={args.n_envs} iterations={args.iterations} "
+        f"task={args.task} device={args.device} n_envs={args.n_envs} iterations={args.iterations} "
         f"torch_threads={args.torch_threads} ft_denoising_steps={cfg.finetune.ft_denoising_steps} "
         f"update_epochs={cfg.finetune.update_epochs} update_threads={args.update_threads} "
         f"env_groups={cfg.finetune.env_groups} minibatch_size={cfg.finetune.minibatch_size}"
