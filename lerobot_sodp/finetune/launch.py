@@ -12,6 +12,7 @@ import contextlib
 import io
 import os
 import sys
+from collections.abc import Mapping
 
 import psutil
 
@@ -44,21 +45,26 @@ def requested_processes(launch_args: list[str]) -> int | None:
     return args.num_processes if args.cpu else None
 
 
-def cpu_launch_processes(environ: dict[str, str], parent_cmdline: list[str]) -> int | None:
-    """N when this process is the single one that `accelerate launch --cpu --num_processes=N>1` started."""
-    started_by_cpu_launcher = (
+def started_by_cpu_launcher(environ: Mapping[str, str]) -> bool:
+    """accelerate's one-process `--cpu` launcher started this process and nothing has made it one of
+    several (it sets MASTER_ADDR only when more processes were asked for; torchrun sets WORLD_SIZE)."""
+    return (
         _is_true(environ.get("ACCELERATE_USE_CPU"))
         and "MASTER_ADDR" in environ
         and "WORLD_SIZE" not in environ
     )
-    if not started_by_cpu_launcher:
+
+
+def cpu_launch_processes(environ: Mapping[str, str], parent_cmdline: list[str]) -> int | None:
+    """N when this process is the single one that `accelerate launch --cpu --num_processes=N>1` started."""
+    if not started_by_cpu_launcher(environ):
         return None
     launch_args = accelerate_launch_args(parent_cmdline)
     n = requested_processes(launch_args) if launch_args is not None else None
     return n if n is not None and n > 1 else None
 
 
-def torchrun_command(n: int, environ: dict[str, str], orig_argv: list[str]) -> list[str] | None:
+def torchrun_command(n: int, environ: Mapping[str, str], orig_argv: list[str]) -> list[str] | None:
     """`python -m torch.distributed.run --nproc_per_node=n ...` re-running this program with its flags;
     None for a program accelerate's launcher does not write (`python -m module ...`, `python script`)."""
     if len(orig_argv) < 2:
@@ -84,17 +90,17 @@ def relaunch_cpu_processes() -> str | None:
     Returns (without exec) a warning when the launch asked for N > 1 CPU processes and cannot be widened;
     None when there is nothing to do.
     """
-    if "WORLD_SIZE" in os.environ or not _is_true(os.environ.get("ACCELERATE_USE_CPU")):
+    if not started_by_cpu_launcher(os.environ):  # the common case: no parent to inspect
         return None
     try:
         parent = psutil.Process().parent()
         parent_cmdline = parent.cmdline() if parent is not None else []
     except psutil.Error:
         parent_cmdline = []
-    n = cpu_launch_processes(dict(os.environ), parent_cmdline)
+    n = cpu_launch_processes(os.environ, parent_cmdline)
     if n is None:
         return None
-    cmd = torchrun_command(n, dict(os.environ), list(sys.orig_argv))
+    cmd = torchrun_command(n, os.environ, list(sys.orig_argv))
     if cmd is None:
         return (
             f"accelerate launch --cpu asked for {n} processes but this program's command line "
@@ -111,9 +117,7 @@ def single_process_cpu_launch_warning(world_size: int) -> str | None:
     """The warning for an `accelerate launch --cpu --num_processes>1` that still runs one process
     (accelerate sets MASTER_ADDR for the processes it never starts): `relaunch_cpu_processes` could not
     widen it."""
-    env = os.environ
-    single = world_size == 1 and "WORLD_SIZE" not in env
-    if single and _is_true(env.get("ACCELERATE_USE_CPU")) and "MASTER_ADDR" in env:
+    if world_size == 1 and started_by_cpu_launcher(os.environ):
         return (
             "accelerate launch --cpu started ONE process (accelerate's --cpu launcher does not start "
             "several without MPI, and it could not be re-run here as several). For N processes on CPU run "
