@@ -171,24 +171,6 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
         hub.stage_push_folder(tmp_path / "incomplete", tmp_path / "push2", card)
 
 
-def _accelerate_toy_finetune(
-    launcher: list[str], port: int, pretrained: Path, out: Path, total_env_steps: int, n_init_episodes: int
-):
-    """`accelerate launch <launcher> -m lerobot_sodp.scripts.finetune` on the toy env, 2 sync envs."""
-    return run_cli(
-        [
-            "accelerate", "launch", *launcher, f"--main_process_port={port}",
-            "-m", "lerobot_sodp.scripts.finetune",
-            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
-            "--finetune.n_envs=2", "--finetune.async_envs=false",
-            f"--finetune.total_env_steps={total_env_steps}", f"--finetune.n_init_episodes={n_init_episodes}",
-            "--finetune.minibatch_size=8",
-            "--finetune.n_eval_episodes=2", "--policy.device=cpu", f"--output_dir={out}",
-        ],
-        timeout=240,
-    )  # fmt: skip
-
-
 @pytest.mark.parametrize(
     ("launcher", "port"),
     [(["--cpu", "--num_processes=2"], 29633), (["--multi_gpu", "--num_processes=2"], 29634)],
@@ -198,7 +180,17 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, 
     """The issue's `accelerate launch --num_processes=2 --cpu` (accelerate starts one process; the fine-tuner
     re-runs itself under torch.distributed.run) and accelerate's multi-process launcher, on a CPU machine."""
     out = tmp_path / "ft"
-    res = _accelerate_toy_finetune(launcher, port, pretrained, out, 64, 2)
+    res = run_cli(
+        [
+            "accelerate", "launch", *launcher, f"--main_process_port={port}",
+            "-m", "lerobot_sodp.scripts.finetune",
+            f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
+            "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=64",
+            "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
+            "--policy.device=cpu", f"--output_dir={out}",
+        ],
+        timeout=240,
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert "started ONE process" not in res.stderr
     assert "weights identical on 2 processes" in res.stderr + res.stdout  # gradients averaged alike
