@@ -121,6 +121,12 @@ class SODPConfig(PreTrainedConfig):
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}.")
 
+    @property
+    def executed_slice(self) -> slice:
+        """The steps of a predicted chunk that run in the env: it starts at the oldest observation step."""
+        start = self.n_obs_steps - 1
+        return slice(start, start + self.n_action_steps)
+
     # lerobot-train's EpisodeAwareSampler drops these last frames of each episode (no full chunk after them).
     @property
     def drop_n_last_frames(self) -> int:

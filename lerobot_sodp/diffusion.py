@@ -66,6 +66,12 @@ class NoiseSchedule:
         ratio = self.num_train_timesteps // num_steps
         return [i * ratio for i in reversed(range(num_steps))]
 
+    def step_pairs(self, num_steps: int) -> list[tuple[int, int]]:
+        """(t, t_prev) of each reverse step, noisiest first; t_prev = -1 is the clean end. The one walk over
+        the chain that sampling, log-probs and the KL regulariser all take."""
+        steps = self.timesteps(num_steps)
+        return list(zip(steps, [*steps[1:], -1], strict=True))
+
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""
         abar = self.alphas_cumprod.to(x0.device)[t].view(-1, *([1] * (x0.ndim - 1)))
@@ -108,10 +114,16 @@ def ddim_step_distribution(
     return mean, max(sigma, min_std)
 
 
-def gaussian_log_prob(x: Tensor, mean: Tensor, std: float) -> Tensor:
-    """log N(x; mean, std^2 I) summed over all but the batch dimension: (B,)."""
+def gaussian_log_prob(x: Tensor, mean: Tensor, std: float, mask: Tensor | None = None) -> Tensor:
+    """log N(x; mean, std^2 I) summed over all but the batch dimension: (B,).
+
+    `mask` (broadcastable to x[0], e.g. (H, 1)) keeps only some dims in the sum: the executed actions of a
+    chunk, whose probability is what the env's reward is evidence about (DPPO)."""
     z = (x - mean) / std
-    return (-0.5 * z.pow(2) - math.log(std) - 0.5 * _LOG_2PI).flatten(1).sum(dim=1)
+    log_p = -0.5 * z.pow(2) - math.log(std) - 0.5 * _LOG_2PI
+    if mask is not None:
+        log_p = log_p * mask
+    return log_p.flatten(1).sum(dim=1)
 
 
 @dataclass
@@ -138,10 +150,12 @@ def sample(
     noise: Tensor | None = None,
     generator: torch.Generator | None = None,
     record_chain: bool = False,
+    log_prob_mask: Tensor | None = None,
 ) -> ChainSample:
     """Run the reverse chain from a^K ~ N(0, I). With eta = min_std = 0 it is deterministic DDIM.
 
-    `record_chain=True` keeps every intermediate a^k and the per-step log-probs, which the fine-tuner stores.
+    `record_chain=True` keeps every intermediate a^k and the per-step log-probs, which the fine-tuner stores;
+    `log_prob_mask` restricts those log-probs to some dims (`gaussian_log_prob`).
     """
     batch = cond.shape[0]
     x = noise if noise is not None else torch.randn((batch, *shape), generator=generator, device=cond.device)
@@ -149,8 +163,7 @@ def sample(
     chain = [x] if record_chain else None
     log_probs = []
     stochastic = max(eta, min_std) > 0
-    for i, t in enumerate(steps):
-        t_prev = steps[i + 1] if i + 1 < len(steps) else -1
+    for t, t_prev in schedule.step_pairs(num_steps):
         mean, std = ddim_step_distribution(schedule, eps_fn(x, t, cond), x, t, t_prev, eta, min_std)
         if std > 0:
             z = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
@@ -160,7 +173,7 @@ def sample(
         if record_chain:
             chain.append(x)
             if stochastic:
-                log_probs.append(gaussian_log_prob(x, mean, std))
+                log_probs.append(gaussian_log_prob(x, mean, std, log_prob_mask))
     if not record_chain:
         return ChainSample(chain=x.unsqueeze(1), log_probs=None, timesteps=steps)
     return ChainSample(
@@ -179,21 +192,23 @@ def chain_log_probs(
     eta: float,
     min_std: float,
     step_indices: list[int] | None = None,
+    log_prob_mask: Tensor | None = None,
 ) -> Tensor:
     """Re-compute log pi_theta(a^{k-1} | a^k, s) of a stored chain (B, S+1, H, A) under the current weights.
 
-    `step_indices` restricts the computation to some steps (the fine-tuned last K'); returns (B, len(steps)).
+    `step_indices` restricts the computation to some steps (the fine-tuned last K'), `log_prob_mask` to some
+    dims; returns (B, len(steps)).
     """
     if max(eta, min_std) <= 0:
         raise ValueError("log-probs need a stochastic sampler: set eta > 0 or min_std > 0")
-    steps = schedule.timesteps(num_steps)
-    if chain.shape[1] != len(steps) + 1:
-        raise ValueError(f"chain has {chain.shape[1]} states, expected num_steps + 1 = {len(steps) + 1}")
-    indices = list(range(len(steps))) if step_indices is None else step_indices
+    pairs = schedule.step_pairs(num_steps)
+    if chain.shape[1] != len(pairs) + 1:
+        raise ValueError(f"chain has {chain.shape[1]} states, expected num_steps + 1 = {len(pairs) + 1}")
+    indices = list(range(len(pairs))) if step_indices is None else step_indices
     out = []
     for i in indices:
-        t, t_prev = steps[i], (steps[i + 1] if i + 1 < len(steps) else -1)
+        t, t_prev = pairs[i]
         x_t = chain[:, i]
         mean, std = ddim_step_distribution(schedule, eps_fn(x_t, t, cond), x_t, t, t_prev, eta, min_std)
-        out.append(gaussian_log_prob(chain[:, i + 1], mean, std))
+        out.append(gaussian_log_prob(chain[:, i + 1], mean, std, log_prob_mask))
     return torch.stack(out, dim=1)

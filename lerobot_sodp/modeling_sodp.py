@@ -141,8 +141,7 @@ class SODPPolicy(PreTrainedPolicy):
             eta=self.config.ddim_eta,
             noise=noise,
         )
-        start = self.config.n_obs_steps - 1
-        return result.actions[:, start : start + self.config.n_action_steps]
+        return result.actions[:, self.config.executed_slice]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -181,9 +180,14 @@ class SODPPolicy(PreTrainedPolicy):
         return net.encode(states, points)
 
     def sample_chain(
-        self, cond: Tensor, net: SODPNetwork | None = None, generator: torch.Generator | None = None
+        self,
+        cond: Tensor,
+        net: SODPNetwork | None = None,
+        generator: torch.Generator | None = None,
+        log_prob_mask: Tensor | None = None,
     ) -> ChainSample:
-        """Sample chunks with the stochastic sampler, returning the chain a^K..a^0 and per-step log-probs."""
+        """Sample chunks with the stochastic sampler, returning the chain a^K..a^0 and per-step log-probs
+        (over the dims `log_prob_mask` keeps, all by default)."""
         net = net if net is not None else self.model
         return diffusion.sample(
             net.eps,
@@ -195,6 +199,7 @@ class SODPPolicy(PreTrainedPolicy):
             min_std=self.config.chain_min_std,
             generator=generator,
             record_chain=True,
+            log_prob_mask=log_prob_mask,
         )
 
     def chain_log_probs(
@@ -203,6 +208,7 @@ class SODPPolicy(PreTrainedPolicy):
         chain: Tensor,
         net: SODPNetwork | None = None,
         step_indices: list[int] | None = None,
+        log_prob_mask: Tensor | None = None,
     ) -> Tensor:
         """Per-step log-probs (B, S) of a stored chain under the current weights of `net`."""
         net = net if net is not None else self.model
@@ -215,4 +221,5 @@ class SODPPolicy(PreTrainedPolicy):
             eta=self.config.chain_eta,
             min_std=self.config.chain_min_std,
             step_indices=step_indices,
+            log_prob_mask=log_prob_mask,
         )

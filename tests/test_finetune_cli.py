@@ -29,7 +29,9 @@ def _check_run(out: Path) -> list[dict]:
         assert (last / "pretrained_model" / f).is_file(), f
     for f in (
         "training_step.json",
-        "optimizer_state.safetensors",
+        "planner/optimizer_state.safetensors",
+        "critic/optimizer_state.safetensors",
+        "critic.safetensors",
         "rng_state.safetensors",
         "finetune_state_rank0.pt",
     ):

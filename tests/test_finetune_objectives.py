@@ -7,8 +7,10 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_sodp import diffusion
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_STATE
+from lerobot_sodp.finetune import advantages as adv_lib
 from lerobot_sodp.finetune import objectives as obj
 from lerobot_sodp.finetune.buffers import TargetBuffer, episode_segments
 from lerobot_sodp.finetune.chain import FineTunedChain
@@ -70,16 +72,110 @@ def test_ppo_loss_clips_beyond_the_trust_region():
 
 
 def test_whiten_and_gae_by_hand():
-    w = obj.whiten(torch.tensor([1.0, 2.0, 3.0]))
+    w = adv_lib.whiten(torch.tensor([1.0, 2.0, 3.0]))
     assert w.mean().item() == pytest.approx(0.0, abs=1e-6) and w.std().item() == pytest.approx(1.0, abs=1e-5)
     rewards = torch.tensor([[1.0], [1.0]])
     values = torch.tensor([[0.5], [0.5]])
-    dones = torch.tensor([[False], [True]])
-    adv, ret = obj.gae(rewards, values, dones, next_value=torch.tensor([10.0]), gamma=0.9, lam=1.0)
-    # t=1 ends the episode: delta = 1 - 0.5 (the 10.0 bootstrap is cut); t=0: 1 + 0.9*0.5 - 0.5 + 0.9*0.5
+    ends = torch.tensor([[False], [True]])
+    next_values = torch.tensor([[0.5], [0.0]])  # t=1 terminated: nothing after it
+    adv, ret = adv_lib.gae(rewards, values, next_values, ends, gamma=0.9, lam=1.0)
+    # t=1: delta = 1 - 0.5; t=0: 1 + 0.9*0.5 - 0.5 + 0.9*0.5
     assert adv[1, 0].item() == pytest.approx(0.5)
     assert adv[0, 0].item() == pytest.approx(1.0 + 0.45 - 0.5 + 0.45)
     assert torch.allclose(ret, adv + values)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    """Two envs, two chunks; env 0's episode hits its time limit in chunk 0 (its last window is worth 10),
+    env 1's truly terminates there. Chunk 1 starts a new episode in both; the rollout ends after it
+    (V = 4)."""
+    values = torch.tensor([[1.0, 1.0], [2.0, 2.0]])
+    final_values = torch.tensor([[10.0, 10.0], [0.0, 0.0]])
+    truncated = torch.tensor([[True, False], [False, False]])
+    terminated = torch.tensor([[False, True], [False, False]])
+    nxt = adv_lib.next_state_values(values, torch.tensor([4.0, 4.0]), final_values, terminated, truncated)
+    assert nxt.tolist() == [[10.0, 0.0], [4.0, 4.0]]
+    rewards = torch.ones(2, 2)
+    adv, ret = adv_lib.gae(rewards, values, nxt, terminated | truncated, gamma=0.5, lam=0.9)
+    # chunk 0: r + 0.5 * V(next) - V, and the lambda-sum stops at the episode end in both envs
+    assert adv[0].tolist() == pytest.approx([1 + 0.5 * 10 - 1, 1 + 0 - 1])
+    assert adv[1].tolist() == pytest.approx([1 + 0.5 * 4 - 2] * 2)
+    # the same rollout read as "every episode end is terminal" (the old behaviour) loses env 0's bootstrap
+    as_terminal = adv_lib.next_state_values(
+        values, torch.tensor([4.0, 4.0]), final_values, terminated | truncated, torch.zeros_like(truncated)
+    )
+    assert as_terminal[0, 0].item() == 0.0
+
+
+def test_return_scaler_divides_by_the_running_std_of_the_discounted_return():
+    scaler = adv_lib.ReturnScaler(gamma=0.5)
+    rewards = torch.tensor([[2.0], [2.0], [2.0]])
+    ends = torch.tensor([[False], [True], [False]])
+    scaler.update(rewards, ends)
+    returns = torch.tensor([2.0, 3.0, 2.0])  # 2, 0.5*2+2, restarted after the episode end: 2
+    assert scaler.mean == pytest.approx(returns.mean().item())
+    assert scaler.var == pytest.approx(returns.var(unbiased=False).item())
+    assert scaler.scale(torch.tensor([1.0])).item() == pytest.approx(1 / math.sqrt(scaler.var + 1e-8))
+    # moments merge over rollouts like one pass over all of them
+    more = torch.tensor([[5.0], [1.0], [0.0]])
+    scaler.update(more, torch.zeros_like(ends))
+    every = torch.cat([returns, torch.tensor([5.0, 3.5, 1.75])])
+    assert scaler.var == pytest.approx(every.var(unbiased=False).item(), rel=1e-6)
+    clone = adv_lib.ReturnScaler(gamma=0.5)
+    clone.load_state_dict(scaler.state_dict())
+    assert clone.std == scaler.std and clone.count == 6
+
+
+def test_denoising_clip_schedule_and_discount():
+    clip = obj.denoising_clip_schedule(4, clip_eps=0.1, clip_eps_base=0.01, rate=3.0)
+    assert clip[0].item() == pytest.approx(0.01) and clip[-1].item() == pytest.approx(0.1)
+    assert bool((clip[1:] > clip[:-1]).all())
+    t = 1 / 3
+    assert clip[1].item() == pytest.approx(0.01 + 0.09 * (math.exp(3 * t) - 1) / (math.exp(3) - 1), rel=1e-5)
+    assert obj.denoising_clip_schedule(1, 0.1, 0.01, 3.0).tolist() == pytest.approx([0.1])
+    assert obj.denoising_discount(3, 0.5).tolist() == [0.25, 0.5, 1.0]
+
+
+def test_gamma_denoising_and_per_step_clip_change_the_loss_as_stated():
+    old = torch.zeros(1, 3)
+    new = torch.zeros(1, 3, requires_grad=True)
+    weights = obj.denoising_discount(3, 0.5)
+    loss, _ = obj.ppo_loss(new, old, torch.tensor([1.0]), 0.2, step_weights=weights)
+    # rho = 1: loss = -mean_k A * w_k
+    assert loss.item() == pytest.approx(-(0.25 + 0.5 + 1.0) / 3)
+    loss.backward()
+    assert new.grad[0].tolist() == pytest.approx([-0.25 / 3, -0.5 / 3, -1.0 / 3])
+    # a per-step clip: the same ratio e^0.05 is inside step 1's range (0.1) and beyond step 0's (0.01)
+    moved = torch.full((1, 2), 0.05, requires_grad=True)
+    loss, stats = obj.ppo_loss(moved, torch.zeros(1, 2), torch.tensor([1.0]), torch.tensor([0.01, 0.1]))
+    assert loss.item() == pytest.approx(-(1.01 + math.exp(0.05)) / 2, rel=1e-6)
+    assert stats["clipfrac"] == 0.5
+    loss.backward()
+    assert moved.grad[0, 0].item() == 0.0 and moved.grad[0, 1].item() < 0
+
+
+def test_executed_slice_mask_keeps_only_the_executed_actions(policy):
+    cfg = policy.config
+    mask = torch.zeros(cfg.horizon, 1)
+    mask[cfg.executed_slice] = 1.0
+    assert cfg.executed_slice == slice(cfg.n_obs_steps - 1, cfg.n_obs_steps - 1 + cfg.n_action_steps)
+    executed = FineTunedChain(policy, log_prob_mask=mask)
+    whole = FineTunedChain(policy)
+    assert (
+        executed.log_prob_dims == cfg.n_action_steps * ACT_DIM
+        and whole.log_prob_dims == cfg.horizon * ACT_DIM
+    )
+    obs = _obs(3, policy)
+    chains, old = executed.sample(obs)
+    # the recorded log-probs equal the recomputed ones, and are the masked part of the whole-chunk ones
+    assert torch.allclose(executed.log_probs(obs, chains), old, atol=1e-4)
+    full = whole.log_probs(obs, chains)
+    assert not torch.allclose(full, old)
+    # moving a non-executed action of a^0 changes the whole-chunk log-prob only
+    edited = chains.clone()
+    edited[:, -1, -1] += 0.5  # the chunk's last step is never executed (horizon 8, executed 1..4)
+    assert torch.allclose(executed.log_probs(obs, edited), old, atol=1e-4)
+    assert not torch.allclose(whole.log_probs(obs, edited), full, atol=1e-3)
 
 
 def test_ratio_is_one_before_the_first_update(policy):
@@ -112,6 +208,24 @@ def test_kl_regulariser_is_zero_at_the_reference_and_pulls_back_after_drift(poli
     _perturb(policy.model)
     kl = obj.step_kl_to_reference(policy, policy.model, chain.frozen, obs, chains, chain.ft_indices)
     assert kl.item() > 0
+    # its scale: a mean per action dim and per denoising step, like the PPO term and L_BC
+    cfg = policy.config
+    cond, ref_cond = (
+        policy.encode_observations(obs, policy.model),
+        policy.encode_observations(obs, chain.frozen),
+    )
+    by_hand = []
+    for i, (t, t_prev) in enumerate(policy.schedule.step_pairs(cfg.num_inference_steps)):
+        x = chains[:, i]
+        step = [
+            diffusion.ddim_step_distribution(
+                policy.schedule, net.eps(x, t, c), x, t, t_prev, cfg.chain_eta, cfg.chain_min_std
+            )
+            for net, c in ((policy.model, cond), (chain.frozen, ref_cond))
+        ]
+        (mean, std), (ref_mean, _) = step
+        by_hand.append(((mean - ref_mean) ** 2 / (2 * std**2)).mean())
+    assert kl.item() == pytest.approx(torch.stack(by_hand).mean().item(), rel=1e-5)
     kl.backward()
     grads = [p.grad for p in policy.model.parameters() if p.grad is not None]
     assert grads and any(g.abs().sum() > 0 for g in grads)

@@ -1,5 +1,6 @@
 """The fine-tune trainer on the toy target env (seconds per run) from a real lerobot-train checkpoint."""
 
+import copy
 import math
 import os
 from pathlib import Path
@@ -9,10 +10,11 @@ import torch
 from helpers import make_state_dataset, run_cli, sodp_train_args
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
+from lerobot_sodp.finetune import objectives as obj
 from lerobot_sodp.finetune.buffers import episode_segments
 from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig, PretrainDatasetConfig
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.toy_env import ToyTargetEnvConfig
 from lerobot_sodp.finetune.trainer import Finetuner
 
 
@@ -49,6 +51,7 @@ def make_cfg(
         save_freq=0,
         lr=1e-4,
         torch_threads=1,
+        critic_warmup_iterations=0,
     )
     env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
     return FinetunePipelineConfig(
@@ -62,7 +65,7 @@ def make_cfg(
 
 
 def _grads(trainer: Finetuner, loss: torch.Tensor) -> torch.Tensor:
-    trainer.optimizer.zero_grad(set_to_none=True)
+    trainer.optimizers["planner"].zero_grad(set_to_none=True)
     loss.backward()
     return torch.cat(
         [
@@ -107,7 +110,7 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         assert len(trainer.target) == expected
         while trainer._seeding():
             trainer.iterate()
-        assert trainer.seed_episodes >= 6
+        assert trainer.counters.seed_episodes >= 6
         assert trainer.iterate()["phase"] == "train"
     finally:
         trainer.close()
@@ -119,7 +122,7 @@ def test_nan_loss_skips_the_update_and_never_reaches_a_checkpoint(pretrained, tm
         trainer.rollout()
         before = [p.detach().clone() for p in trainer.policy.model.parameters()]
         adv = torch.full_like(trainer.storage.rewards, float("nan"))
-        stats = trainer.update(trainer.storage, adv)
+        stats = trainer.update(trainer.storage, adv, returns=torch.zeros_like(adv))
         assert stats["updates"] == 0 and stats["skipped_updates"] > 0
         assert all(torch.equal(a, b) for a, b in zip(before, trainer.policy.model.parameters()))
         path = trainer.save()
@@ -217,12 +220,15 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_p
         part.close()
     resumed = Finetuner(make_cfg(pretrained, tmp_path / "part", total_env_steps=120, resume=True, **common))
     try:
-        assert resumed.iteration == int(train_rows[1]["iteration"]) and len(resumed.target) > 0
+        assert resumed.counters.iteration == int(train_rows[1]["iteration"]) and len(resumed.target) > 0
         resumed.run()
     finally:
         resumed.close()
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
     assert len(rows_b) == len(rows)
+    # a GAE run (the default) logs its critic's fit and the reward scale; both continue across the resume,
+    # so the rows after it can only match if the critic, its optimizer and the scaler were restored
+    assert all(r["explained_variance"] != "" and float(r["return_scale"]) > 0 for r in train_rows)
     for a, b in zip(rows, rows_b):
         a, b = _comparable(a), _comparable(b)
         assert a.keys() == b.keys()
@@ -244,7 +250,7 @@ def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
     try:
         episodes = trainer.rollout()
         assert marker.exists(), "the worker never crashed: the test did not test anything"
-        assert trainer.env_restarts == 1 and len(episodes) >= 2
+        assert trainer.counters.env_restarts == 1 and len(episodes) >= 2
         assert int(trainer.storage.env_steps.sum()) > 0
     finally:
         trainer.close()
@@ -293,3 +299,199 @@ def test_pipelined_env_groups_fill_the_same_slots_as_one_group(pretrained, tmp_p
     for a, b in zip(stored[1], stored[2], strict=True):
         assert torch.equal(a, b)
     assert not torch.equal(stored[1][0][:, 0], stored[1][0][:, 1])  # envs differ: the check has teeth
+
+
+def _snapshot(trainer: Finetuner) -> dict:
+    return copy.deepcopy(
+        {
+            "planner": trainer.policy.model.state_dict(),
+            "critic": trainer.critic.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in trainer.optimizers.items()},
+        }
+    )
+
+
+def _restore_snapshot(trainer: Finetuner, snap: dict) -> None:
+    trainer.policy.model.load_state_dict(snap["planner"])
+    trainer.critic.load_state_dict(snap["critic"])
+    for k, o in trainer.optimizers.items():
+        o.load_state_dict(copy.deepcopy(snap["optimizers"][k]))
+
+
+def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_path):
+    """Planner and critic are clipped and stepped apart: scaling the critic's loss by 1e8 leaves the
+    planner's update exactly as it was (with one shared norm clip it would all but vanish)."""
+    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="none"))
+    try:
+        trainer.rollout()
+        adv, ret, _ = trainer.advantages(trainer.storage)
+        st = trainer.storage
+        obs = {k: v[:, 0].clone() for k, v in st.obs.items()}
+        chains, old = st.chains[:, 0], st.log_probs[:, 0]
+        snap = _snapshot(trainer)
+        steps = {}
+        for scale in (1.0, 1e8):
+            _restore_snapshot(trainer, snap)
+            new = trainer.chain.log_probs(obs, chains)
+            ppo, _ = obj.ppo_loss(new, old, adv[:, 0], trainer.clip_eps, trainer.log_prob_scale)
+            feats = obj.StateCritic.features(obs, trainer.policy.config.state_input_keys)
+            critic = scale * (trainer.critic(feats) - ret[:, 0]).pow(2).mean()
+            norms = trainer._apply(ppo, critic)
+            assert norms is not None and norms["critic_grad_norm"] > 0
+            steps[scale] = [
+                (p - snap["planner"][k]).clone() for k, p in trainer.policy.model.state_dict().items()
+            ]
+        assert any(d.abs().sum() > 0 for d in steps[1.0])
+        for a, b in zip(steps[1.0], steps[1e8], strict=True):
+            assert torch.equal(a, b)
+    finally:
+        trainer.close()
+
+
+def test_critic_warmup_iterations_train_the_critic_only(pretrained, tmp_path):
+    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="none", critic_warmup_iterations=1))
+    try:
+        planner = [p.detach().clone() for p in trainer.planner_params]
+        critic = [p.detach().clone() for p in trainer.critic_params]
+        row = trainer.iterate()
+        assert row["critic_warmup"] == 1 and "loss_ppo" not in row and row["loss_value"] > 0
+        assert all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
+        assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.critic_params, strict=True))
+        row = trainer.iterate()
+        assert row["critic_warmup"] == 0 and "loss_ppo" in row
+        assert not all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
+    finally:
+        trainer.close()
+
+
+@pytest.mark.parametrize("end_on_success", [False, True])
+def test_training_episodes_run_to_the_time_limit_unless_end_on_success(pretrained, tmp_path, end_on_success):
+    """Every action succeeds (success_distance 100): full-length training episodes are truncated at the time
+    limit (bootstrapped), episodes that end on success are terminated after one chunk."""
+    cfg = make_cfg(
+        pretrained, tmp_path / "run", reg="none", n_envs=2, end_on_success=end_on_success,
+        env_kwargs={"success_distance": 100.0, "episode_length": 8},
+    )  # fmt: skip
+    trainer = Finetuner(cfg)
+    try:
+        episodes = trainer.rollout()
+        st = trainer.storage
+        assert all(e["success"] for e in episodes)
+        if end_on_success:
+            assert st.terminated.all() and not st.truncated.any()
+            assert all(e["length"] == 1 for e in episodes)
+        else:
+            assert st.truncated[-1].all() and not st.terminated.any() and not st.dones[0].any()
+            assert all(e["length"] == 8 for e in episodes)
+            # the window a truncated episode ended on is kept for the bootstrap, and it is not the next
+            # episode's first window
+            assert not torch.equal(st.final_obs["observation.state"][-1], st.next_obs["observation.state"])
+        # evaluation keeps the env config's own episode end (terminate_on_success=True)
+        assert trainer.evaluate()["eval_success_rate"] == 1.0
+        assert trainer.eval_env.call("terminate_on_success") == (True,) * trainer.eval_env.num_envs
+    finally:
+        trainer.close()
+
+
+def test_seeding_goes_on_until_a_success_or_its_budget(pretrained, tmp_path):
+    """No action ever succeeds: seeding runs past n_init_episodes up to max_init_episodes; the bc_only run
+    then reports its regulariser as a no-op (0 updates) instead of training on nothing."""
+    cfg = make_cfg(
+        pretrained, tmp_path / "run", objective="bc_only", reg="bc", n_envs=4, n_init_episodes=2,
+        max_init_episodes=12, env_kwargs={"success_distance": 0.0},
+    )  # fmt: skip
+    trainer = Finetuner(cfg)
+    try:
+        phases = []
+        while trainer._seeding():
+            phases.append(trainer.iterate()["phase"])
+        assert phases == ["seed"] * 3 and trainer.counters.seed_episodes == 12
+        row = trainer.iterate()
+        assert row["phase"] == "train" and row["reg_updates"] == 0 and row["updates"] == 0
+    finally:
+        trainer.close()
+
+
+def test_logprob_actions_clip_schedule_and_reward_scale_options(pretrained, tmp_path):
+    runs = {}
+    for name, extra in {
+        "executed": {},
+        "chunk": {"logprob_actions": "chunk"},
+        "raw": {"running_reward_scale": False},
+    }.items():
+        trainer = Finetuner(make_cfg(pretrained, tmp_path / name, reg="none", clip_eps=0.05,
+                                     clip_eps_base=0.005, gamma_denoising=0.5, **extra))  # fmt: skip
+        try:
+            trainer.rollout()
+            _, ret, _ = trainer.advantages(trainer.storage)
+            runs[name] = (trainer.storage.chains.clone(), trainer.storage.log_probs.clone(), ret, trainer)
+        finally:
+            trainer.close()
+    executed, chunk, raw = runs["executed"], runs["chunk"], runs["raw"]
+    assert torch.equal(executed[0], chunk[0])  # the same chains (the mask does not change sampling) ...
+    assert not torch.allclose(executed[1], chunk[1])  # ... but their log-probs cover other dims
+    cfg = executed[3].policy.config
+    assert executed[3].log_prob_scale == 1 / (cfg.n_action_steps * 4)
+    assert chunk[3].log_prob_scale == 1 / (cfg.horizon * 4)
+    assert not torch.allclose(executed[2], raw[2])  # the running scale changes the critic's targets
+    assert raw[3].return_scaler is None and executed[3].return_scaler.std != 1.0
+    k = len(executed[3].chain.ft_indices)
+    assert executed[3].clip_eps[0].item() == pytest.approx(0.005)
+    assert executed[3].clip_eps[-1].item() == pytest.approx(0.05)
+    assert executed[3].step_weights.tolist() == pytest.approx([0.5 ** (k - 1 - i) for i in range(k)])
+
+
+def test_an_env_config_outside_the_contract_is_refused(pretrained, tmp_path):
+    """LeRobot's own (pixel) `metaworld` env, a likely slip for `metaworld_state`."""
+    from lerobot.envs.configs import MetaworldEnv
+
+    cfg = make_cfg(pretrained, tmp_path / "run")
+    cfg.env = MetaworldEnv()
+    with pytest.raises(TypeError, match=r"--env.type=metaworld .*FinetuneEnvConfig \(task_names"):
+        cfg.validate()
+
+
+def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretrained, tmp_path):
+    """Hand-made outcomes on a real rollout's storage: env 0 succeeds first in chunk 0 of 2, env 1 never."""
+    sizes = {}
+    for until in (False, True):
+        trainer = Finetuner(make_cfg(pretrained, tmp_path / f"u{until}", reg="bc", n_envs=2,
+                                     target_until_success=until))  # fmt: skip
+        try:
+            trainer.rollout()
+            st = trainer.storage
+            st.chunk_success[:] = torch.tensor([[True, False], [True, False]])
+            st.terminated[:] = False
+            st.truncated[:] = torch.tensor([[False, False], [True, True]])
+            trainer.add_successes(st)
+            sizes[until] = len(trainer.target)
+            if until:  # the kept pair is chunk 0's, with its own observation window
+                assert torch.equal(trainer.target.chunks[0], st.chains[0, 0, -1])
+        finally:
+            trainer.close()
+    assert sizes == {False: 2, True: 1}
+
+
+def test_reg_timing_after_takes_the_regulariser_steps_after_the_ppo_epochs(pretrained, tmp_path):
+    stats = {}
+    for timing in ("joint", "after"):
+        trainer = Finetuner(make_cfg(pretrained, tmp_path / timing, reg="bc", reg_timing=timing))
+        try:
+            trainer.rollout()
+            st = trainer.storage
+            trainer.target.add_episode({k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1])
+            adv, ret, _ = trainer.advantages(st)
+            stats[timing] = trainer.update(st, adv, ret)
+        finally:
+            trainer.close()
+    minibatches = 2 * math.ceil(8 / 16)  # 2 epochs over 2 chunks x 4 envs in minibatches of 16
+    # joint: one step per minibatch with PPO + BC + critic; after: the PPO/critic steps, then as many BC steps
+    assert stats["joint"]["updates"] == minibatches and stats["joint"]["reg_updates"] == minibatches
+    assert stats["after"]["updates"] == 2 * minibatches and stats["after"]["reg_updates"] == minibatches
+
+
+def test_a_sampler_without_a_std_floor_is_refused(pretrained, tmp_path):
+    cfg = make_cfg(pretrained, tmp_path / "run")
+    cfg.policy.chain_min_std = 0.0
+    with pytest.raises(ValueError, match=r"--policy.chain_min_std .* must be > 0"):
+        cfg.validate()

@@ -236,9 +236,10 @@ def test_ordering_verdicts_on_hand_made_numbers(rp):
     assert zero.within_noise is True and "2 standard errors = 0.0" not in zero.text
 
 
-def _fabricate_outputs(rp, plan, rng) -> dict[str, float]:
+def _fabricate_outputs(rp, plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, float]:
     """Write, for every step of `plan`, the files its CLI writes (done.json, eval_info.json, metrics.csv, the
-    SAC buffer), with made-up numbers; return eval step name -> success written."""
+    SAC buffer), with made-up numbers; return eval step name -> success written. Fine-tune runs named in
+    `no_op` never applied their regulariser."""
     import numpy as np
 
     from lerobot_sodp.finetune.metrics import MetricsLog
@@ -267,9 +268,10 @@ def _fabricate_outputs(rp, plan, rng) -> dict[str, float]:
             written[s.name] = groups
         elif kind == "finetune":
             log = MetricsLog(folder / "out" / "metrics.csv")
+            reg_updates = 0 if s.name in no_op else 4
             for it in range(1, 4):
                 log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it, "seed_env_steps": 500,
-                            "eval_success_rate": it / 4})  # fmt: skip
+                            "eval_success_rate": it / 4, "reg_updates": reg_updates})  # fmt: skip
         (folder / "done.json").write_text(json.dumps({"name": s.name, "cmd": s.cmd, "wall_s": 60.0}))
     return written
 
@@ -309,6 +311,27 @@ def test_report_from_finished_steps(rp, tmp_path):
     summary = json.loads((tmp_path / "results.json").read_text())
     assert summary["main"]["bc"]["reach-v3"] == [bc]
     assert {v["claim"] for v in summary["verdicts"]} >= {"bc > kl", "SODP (bc) > BC-only"}
+
+
+def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
+    """BC-only with an empty target buffer trained nothing: its cell says no-op (no number) and the verdict
+    leaves that task out; SODP's cell keeps its number (its PPO term ran) and is marked."""
+    import dataclasses
+
+    import numpy as np
+
+    p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "bc_only"))
+    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+    no_op = ("ft_reach-v3_multi_bc_only_seed0", "ft_reach-v3_multi_bc_seed0")
+    written = _fabricate_outputs(rp, plan, np.random.default_rng(1), no_op=no_op)
+    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+    bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
+    assert (
+        "| BC only, no PPO (`objective=bc_only`) | no-op (1 of 1 seeds: no success to imitate) | - |" in text
+    )
+    assert f"| {bc:.1f} (BC no-op in 1 of 1 seeds) | {bc:.1f} |" in text
+    assert "**SODP (bc) > BC-only: not measured**" in text
 
 
 def test_core_budget_and_no_back_filling(rp, tmp_path):

@@ -346,16 +346,17 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     singles = {t: plan.planner((t,), MAIN_SELECT, p.single_task_steps) for t in p.finetune_tasks}
     plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
 
-    # (4) fine-tuning, main table first; the extra tables' planners and runs after it
+    # (4) fine-tuning, main table first (its variants in order, each over its seeds); the extra tables'
+    # planners and runs after it
     main_runs = []
-    for seed in p.seeds:
-        for task in p.finetune_tasks:
-            for variant in p.variants:
+    for variant in p.variants:
+        for seed in p.seeds_of(variant):
+            for task in p.finetune_tasks:
                 main_runs.append(plan.finetune(multi, task, variant, seed))
     for t, single in singles.items():
         plan.evaluate(single.step, single.ckpt, (t,), t)
     if p.single_task_finetune:
-        for seed in p.seeds:
+        for seed in p.seeds_of("single_bc"):
             for t, single in singles.items():
                 plan.finetune(single, t, "bc", seed)
     quality = {}

@@ -15,14 +15,16 @@ MT10 = MT10_TASKS
 # Meta-World's episode limit: one fine-tune iteration is n_envs * 500 env steps
 EPISODE_LENGTH = METAWORLD_MAX_EPISODE_STEPS
 
-# Fine-tune variants of the main table: name -> (reg, objective). Lambda variants are `bc_lam<x>`.
+# Fine-tune variants of the main table: name -> (reg, objective). Lambda variants are `bc_lam<x>`. The first
+# three are the issue's core comparison (SODP vs BC-only vs PPO alone) and run on every seed first.
 VARIANTS: dict[str, tuple[str, str]] = {
     "bc": ("bc", "ppo"),  # SODP
     "none": ("none", "ppo"),  # PPO only (DPPO)
+    "bc_only": ("bc", "bc_only"),  # BC on the target buffer, no PPO term
     "kl": ("kl", "ppo"),  # KL to the frozen pre-trained planner
     "pretrain": ("pretrain", "ppo"),  # keep the pre-training loss on the pre-training data
-    "bc_only": ("bc", "bc_only"),  # BC on the target buffer, no PPO term
 }
+CORE_VARIANTS = ("bc", "none", "bc_only")
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,8 @@ class Preset:
     seeds: tuple[int, ...] = (0, 1)
     # Seeds of the SAC-from-scratch baseline only (None = seeds).
     sac_baseline_seeds: tuple[int, ...] | None = None
+    # Seeds of the other fine-tunes (kl, pretrain, SODP from the single-task planners); None = seeds.
+    ablation_seeds: tuple[int, ...] | None = None
     # Fine-tune variants of the main table (keys of VARIANTS).
     variants: tuple[str, ...] = tuple(VARIANTS)
     # Also fine-tune (reg=bc) each single-task planner on its task: multi- vs single-task after fine-tuning.
@@ -119,6 +123,12 @@ class Preset:
     @property
     def baseline_seeds(self) -> tuple[int, ...]:
         return self.seeds if self.sac_baseline_seeds is None else self.sac_baseline_seeds
+
+    def seeds_of(self, variant: str) -> tuple[int, ...]:
+        """The seeds a main-table variant runs (`single_bc`: SODP from the single-task planners)."""
+        if variant in CORE_VARIANTS or self.ablation_seeds is None:
+            return self.seeds
+        return self.ablation_seeds
 
     @property
     def lambda_on(self) -> str:

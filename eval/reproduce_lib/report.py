@@ -7,7 +7,6 @@ hand-made ones in tests/test_reproduce.py).
 
 from __future__ import annotations
 
-import csv
 import datetime
 import json
 import math
@@ -20,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from reproduce_lib.plan import ADROIT_CONFIG, ADROIT_SELECT, MAIN_SELECT, NEAR_OPTIMAL, REPO_ROOT, Plan, _lam
 from reproduce_lib.steps import read_done
+
+from lerobot_sodp.finetune.metrics import read_metrics
 
 NAMES = {
     "pretrained_multi": "pre-trained, multi-task (no fine-tuning)",
@@ -119,11 +120,6 @@ def ordering_verdicts(main: dict[str, Numbers], n_episodes: int) -> list[Verdict
 
 
 # ---------------------------------------------------------------- reading step outputs
-def read_metrics(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def eval_curve(rows: list[dict]) -> list[tuple[float, float]]:
     """(env steps, deterministic eval success in %) of a fine-tune run's metrics.csv rows."""
     return [
@@ -166,13 +162,34 @@ def _wall(plan: Plan, name: str) -> float | None:
     return done["wall_s"] if done else None
 
 
+def regulariser_updates(plan: Plan, name: str) -> int | None:
+    """Minibatch steps of a finished fine-tune run that applied its regulariser (None: not finished)."""
+    path = plan.out(name) / "metrics.csv"
+    if not (read_done(plan.work, name) and path.exists()):
+        return None
+    return sum(int(r.get("reg_updates") or 0) for r in read_metrics(path) if r["phase"] == "train")
+
+
 def finetune_numbers(plan: Plan, **meta) -> Numbers:
-    """task -> lerobot-eval success of each seed's fine-tuned checkpoint matching `meta`."""
+    """task -> lerobot-eval success of each seed's fine-tuned checkpoint matching `meta`. A BC-only run
+    whose regulariser never applied (empty target buffer: no success to imitate) trained nothing: it is a
+    no-op, not a number, and is left out (`no_op_tasks`)."""
     out: Numbers = {}
     for s in plan.find(kind="finetune", **meta):
+        if s.meta["variant"] == "bc_only" and regulariser_updates(plan, s.name) == 0:
+            continue
         value = plan.success(s.name, s.meta["task"])
         if value is not None:
             out.setdefault(s.meta["task"], []).append(value)
+    return out
+
+
+def no_op_tasks(plan: Plan, variant: str) -> dict[str, int]:
+    """task -> how many finished runs of `variant` (multi-task planner) never applied their regulariser."""
+    out: dict[str, int] = {}
+    for s in plan.find(kind="finetune", planner="multi", variant=variant):
+        if regulariser_updates(plan, s.name) == 0:
+            out[s.meta["task"]] = out.get(s.meta["task"], 0) + 1
     return out
 
 
@@ -373,8 +390,27 @@ def write_report(plan: Plan, results_dir: Path, status: dict[str, str], elapsed_
     singles = ["single_bc"] if p.single_task_finetune else []
     for key in ["pretrained_multi", "pretrained_single", *p.variants, *singles, "sac"]:
         nums = main.get(key, {})
-        rows.append([NAMES[key]] + [fmt_cell(nums.get(t)) for t in tasks] + [_mean_over_tasks(nums, tasks)])
+        no_op = no_op_tasks(plan, key) if key in ("bc", "bc_only") else {}
+        cells = []
+        for t in tasks:
+            cell = fmt_cell(nums.get(t))
+            if no_op.get(t):
+                seeds = f"{no_op[t]} of {len(p.seeds)} seeds"
+                cell = (
+                    f"no-op ({seeds}: no success to imitate)"
+                    if key == "bc_only" and cell == "-"
+                    else f"{cell} (BC no-op in {seeds})"
+                )
+            cells.append(cell)
+        rows.append([NAMES[key], *cells, _mean_over_tasks(nums, tasks)])
     lines += ["## Main table: success (%) on the fine-tune tasks", "", md_table(header, rows), ""]
+    if any(no_op_tasks(plan, v) for v in ("bc", "bc_only") if v in p.variants):
+        lines += [
+            "A no-op regulariser made 0 updates: the target buffer stayed empty (no pre-trained rollout, "
+            "seeding episode or fine-tune episode succeeded), so BC-only trained nothing and its cell is no "
+            "number; the verdicts leave those tasks out.",
+            "",
+        ]
 
     # cost table
     rows = []

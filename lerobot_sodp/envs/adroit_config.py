@@ -14,6 +14,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
+from lerobot_sodp.envs.base import FinetuneEnvConfig
 
 ADROIT_TASKS: dict[str, str] = {
     "door": "AdroitHandDoor-v1",
@@ -55,7 +56,7 @@ def check_adroit_task(task: str | None) -> str:
 
 @EnvConfig.register_subclass("adroit")
 @dataclass
-class AdroitEnvConfig(EnvConfig):
+class AdroitEnvConfig(FinetuneEnvConfig):
     # door | hammer | pen (one per config: their action sizes are 28 / 26 / 24).
     task: str = "door"
     fps: int = ADROIT_FPS
@@ -137,13 +138,18 @@ class AdroitEnvConfig(EnvConfig):
         """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
         return (__name__, "lerobot_sodp.envs.adroit", "gymnasium_robotics", "mujoco", "open3d")
 
-    def make_single_env(self, task: str | None = None) -> gym.Env:
+    def make_single_env(
+        self, task: str | None = None, *, terminate_on_success: bool | None = None
+    ) -> gym.Env:
         """One un-vectorised env for `task` (default: this config's task)."""
         from lerobot_sodp.envs.adroit import AdroitPointCloudEnv
 
         task = self.task if task is None else check_adroit_task(task)
         low, high = self.crop_box(task)
-        return AdroitPointCloudEnv(task=task, crop_low=low, crop_high=high, **self.gym_kwargs)
+        kwargs = self.gym_kwargs
+        if terminate_on_success is not None:
+            kwargs["terminate_on_success"] = terminate_on_success
+        return AdroitPointCloudEnv(task=task, crop_low=low, crop_high=high, **kwargs)
 
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False

@@ -21,6 +21,7 @@ from lerobot_sodp.constants import (
     METAWORLD_OBS_DIM,
     OBS_STATE,
 )
+from lerobot_sodp.envs.base import FinetuneEnvConfig
 
 MT10_TASKS: tuple[str, ...] = (
     "reach-v3",
@@ -72,7 +73,7 @@ def resolve_metaworld_tasks(task: str) -> list[str]:
 
 @EnvConfig.register_subclass("metaworld_state")
 @dataclass
-class MetaworldStateEnvConfig(EnvConfig):
+class MetaworldStateEnvConfig(FinetuneEnvConfig):
     # A Meta-World v3 task name (any of MT50), a comma-separated list, or `mt10` / `mt50`. Each task is its
     # own evaluation group in lerobot-eval's report.
     task: str = "reach-v3"
@@ -123,7 +124,9 @@ class MetaworldStateEnvConfig(EnvConfig):
         """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
         return (__name__, "lerobot_sodp.envs.metaworld_state", "metaworld", "mujoco")
 
-    def make_single_env(self, task: str | None = None) -> gym.Env:
+    def make_single_env(
+        self, task: str | None = None, *, terminate_on_success: bool | None = None
+    ) -> gym.Env:
         """One un-vectorised env for `task` (default: the only task of this config)."""
         from lerobot_sodp.envs.metaworld_state import MetaworldStateEnv
 
@@ -132,7 +135,10 @@ class MetaworldStateEnvConfig(EnvConfig):
             if len(names) != 1:
                 raise ValueError(f"make_single_env needs a task: this config names {len(names)} tasks.")
             task = names[0]
-        return MetaworldStateEnv(task=task, **self.gym_kwargs)
+        kwargs = self.gym_kwargs
+        if terminate_on_success is not None:
+            kwargs["terminate_on_success"] = terminate_on_success
+        return MetaworldStateEnv(task=task, **kwargs)
 
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False

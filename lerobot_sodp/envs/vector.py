@@ -19,9 +19,10 @@ def main_modules() -> list[str]:
 
     Every worker runs the parent's main module again (as `__mp_main__`) before it unpickles its env: for
     `lerobot-sodp-finetune` (`from lerobot_sodp.scripts.finetune import main`) that imports LeRobot's
-    policies and configs in each worker, ~220 MB private memory each. With these modules in the forkserver
-    the re-run finds them already imported and shared. (The forkserver's own `"__main__"` preload entry
-    does not do this: CPython 3.12 never passes it the main path.)
+    policies and configs in each worker, each with its own private copy. With these modules in the
+    forkserver the re-run finds them already imported and shared (memory measured: eval/README.md). (The
+    forkserver's own `"__main__"` preload entry does not do this: CPython 3.12 never passes it the main
+    path.)
     """
     main = sys.modules.get("__main__")
     if main is None:
@@ -50,10 +51,10 @@ def preload_in_forkserver(modules: Sequence[str]) -> None:
     """Import `modules` (and the program's main module) once in the forkserver that async env workers fork
     from.
 
-    Each worker otherwise imports torch, LeRobot and the simulator itself when it unpickles its env factory:
-    ~480 MB private memory per Meta-World worker, ~110 MB when these pages are shared copy-on-write (measured
-    with /proc/<pid>/smaps_rollup). Takes effect only before the process's forkserver starts, i.e. at its
-    first async env; later calls add nothing to running workers but cost nothing.
+    Each worker otherwise imports torch, LeRobot and the simulator itself when it unpickles its env factory,
+    into private memory; preloaded, those pages are shared copy-on-write (eval/bench_env_memory.py). Takes
+    effect only before the process's forkserver starts, i.e. at its first async env; later calls add
+    nothing to running workers but cost nothing.
     """
     wanted = [*main_modules(), *modules]
     _FORKSERVER_PRELOAD.extend(m for m in wanted if m not in _FORKSERVER_PRELOAD)

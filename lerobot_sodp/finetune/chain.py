@@ -3,6 +3,8 @@
 `policy.model` is the fine-tuned copy; `frozen` is the pre-trained planner, never updated. With
 `ft_denoising_steps = K'`, the first S - K' steps of the S-step chain run `frozen` and only the last K' run
 (and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl` regulariser.
+`log_prob_mask` (H, 1) keeps only some steps of the chunk in the log-probs (the fine-tuner's default: the
+executed ones, the only ones the reward is evidence about).
 """
 
 from __future__ import annotations
@@ -16,8 +18,15 @@ from lerobot_sodp import diffusion
 
 
 class FineTunedChain:
-    def __init__(self, policy, ft_denoising_steps: int | None = None, frozen=None):
+    def __init__(
+        self,
+        policy,
+        ft_denoising_steps: int | None = None,
+        frozen=None,
+        log_prob_mask: Tensor | None = None,
+    ):
         self.policy = policy
+        self.log_prob_mask = log_prob_mask
         self.num_steps = policy.config.num_inference_steps
         k_ft = self.num_steps if ft_denoising_steps is None else ft_denoising_steps
         if not 1 <= k_ft <= self.num_steps:
@@ -44,7 +53,7 @@ class FineTunedChain:
         """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K')."""
         cond = self.policy.encode_observations(obs, self.model)
         if self.n_frozen_steps == 0:
-            out = self.policy.sample_chain(cond, net=self.model)
+            out = self.policy.sample_chain(cond, net=self.model, log_prob_mask=self.log_prob_mask)
             return out.chain, out.log_probs
         cfg = self.policy.config
         frozen_cond = self.policy.encode_observations(obs, self.frozen)
@@ -64,10 +73,20 @@ class FineTunedChain:
             eta=cfg.chain_eta,
             min_std=cfg.chain_min_std,
             record_chain=True,
+            log_prob_mask=self.log_prob_mask,
         )
         return out.chain, out.log_probs[:, self.ft_indices]
 
     def log_probs(self, obs: dict[str, Tensor], chain: Tensor) -> Tensor:
         """log pi_theta at the fine-tuned steps (B, K') under the current weights (with grad)."""
         cond = self.policy.encode_observations(obs, self.model)
-        return self.policy.chain_log_probs(cond, chain, net=self.model, step_indices=self.ft_indices)
+        return self.policy.chain_log_probs(
+            cond, chain, net=self.model, step_indices=self.ft_indices, log_prob_mask=self.log_prob_mask
+        )
+
+    @property
+    def log_prob_dims(self) -> int:
+        """How many action dims each step's log-prob sums over (for the per-dimension mean ratio)."""
+        cfg = self.policy.config
+        rows = cfg.horizon if self.log_prob_mask is None else int(self.log_prob_mask.sum().item())
+        return rows * cfg.action_feature.shape[0]

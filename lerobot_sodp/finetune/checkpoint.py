@@ -4,10 +4,10 @@ them:
     checkpoints/<env_steps>/
         pretrained_model/   config.json, model.safetensors, policy_{pre,post}processor*.{json,safetensors},
                             finetune_config.json (this run's CLI config)
-        training_state/     training_step.json, rng_state.safetensors, optimizer_*.{json,safetensors}
-                            (LeRobot's own writers), frozen_model.safetensors (the pre-trained copy),
-                            critic.safetensors (gae), finetune_state_rank<r>.pt (target buffer, counters,
-                            per-process RNG)
+        training_state/     training_step.json, rng_state.safetensors, planner/ and critic/ (gae) with
+                            optimizer_*.{json,safetensors} (LeRobot's own writers), frozen_model.safetensors
+                            (the pre-trained copy), critic.safetensors (gae), finetune_state_rank<r>.pt
+                            (run counters, target buffer, reward scale, per-process RNG)
     checkpoints/last -> <env_steps>
 
 A checkpoint is written to a hidden sibling folder and renamed into place, and refused if any weight is not
@@ -70,7 +70,7 @@ def save_checkpoint(
     preprocessor,
     postprocessor,
     cfg,
-    optimizer: torch.optim.Optimizer,
+    optimizers: dict[str, torch.optim.Optimizer],
     frozen: torch.nn.Module,
     critic: torch.nn.Module | None,
     rank_states: list[dict],
@@ -88,7 +88,7 @@ def save_checkpoint(
     preprocessor.save_pretrained(pretrained)
     postprocessor.save_pretrained(pretrained)
     save_config(cfg, pretrained / FINETUNE_CONFIG)
-    save_training_state(tmp, env_steps, optimizer, None, num_processes=len(rank_states))
+    save_training_state(tmp, env_steps, optimizers, None, num_processes=len(rank_states))
     state_dir = tmp / TRAINING_STATE_DIR
     save_file({k: v.contiguous() for k, v in frozen.state_dict().items()}, state_dir / FROZEN_MODEL)
     if critic is not None:
@@ -103,16 +103,26 @@ def save_checkpoint(
 
 
 def load_training_state(
-    checkpoint_dir: Path, rank: int, optimizer: torch.optim.Optimizer, frozen: torch.nn.Module, critic
+    checkpoint_dir: Path,
+    rank: int,
+    optimizers: dict[str, torch.optim.Optimizer],
+    frozen: torch.nn.Module,
+    critic,
 ) -> dict:
-    """Restore optimizer, frozen copy and critic in place; return this process's saved state."""
+    """Restore optimizers, frozen copy and critic in place; return this process's saved state."""
     state_dir = Path(checkpoint_dir) / TRAINING_STATE_DIR
     path = state_dir / rank_state_file(rank)
     if not path.exists():
         raise FileNotFoundError(
             f"{path} is missing: the run being resumed used fewer processes than this one (rank {rank})."
         )
-    load_optimizer_state(optimizer, state_dir)
+    for name in optimizers:
+        if not (state_dir / name).is_dir():
+            raise FileNotFoundError(
+                f"{state_dir / name} is missing: the run being resumed had no '{name}' optimizer "
+                "(another --finetune.advantage or an older version)."
+            )
+    load_optimizer_state(optimizers, state_dir)
     frozen.load_state_dict(load_file(state_dir / FROZEN_MODEL))
     if critic is not None:
         critic.load_state_dict(load_file(state_dir / CRITIC))

@@ -15,9 +15,13 @@ from lerobot import envs, policies  # noqa: F401  (registers LeRobot's env/polic
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_sodp.envs.base import require_finetune_env
+
 OBJECTIVES = ("ppo", "bc_only")
 ADVANTAGES = ("whiten", "gae")
 REGULARISERS = ("bc", "none", "kl", "pretrain")
+LOGPROB_ACTIONS = ("executed", "chunk")
+REG_TIMINGS = ("joint", "after")
 
 logger = logging.getLogger(__name__)
 
@@ -34,11 +38,15 @@ class PretrainDatasetConfig:
 class FinetuneConfig:
     # ---- Rollouts
     # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks).
-    n_envs: int = 4
+    n_envs: int = 8
     # Fine-tuning budget in environment steps, summed over processes (the target-buffer seeding is extra).
-    total_env_steps: int = 100_000
+    total_env_steps: int = 150_000
     # Chunks per env per iteration; None = one full episode (ceil(episode_length / n_action_steps)).
     n_steps: int | None = None
+    # Training episodes end at the first success, as evaluation's do. False (the default) runs them to the
+    # time limit: Meta-World's dense reward stays positive after a success, so a return that stopped there
+    # would pay succeeding less. An episode is a success if any of its steps is, either way.
+    end_on_success: bool = False
     # Use gymnasium's AsyncVectorEnv (one worker process per env) instead of SyncVectorEnv.
     async_envs: bool = True
     # The async training envs run as this many groups, pipelined: the policy samples one group's chunks while
@@ -48,43 +56,55 @@ class FinetuneConfig:
     env_timeout_s: float = 120.0
     # How many times per run crashed/hung env workers are restarted before giving up.
     max_env_restarts: int = 5
-    # Scale applied to the chunk reward (sum of env rewards over the executed steps) before advantages.
+    # Constant factor on the chunk reward (the sum of env rewards over its executed steps).
     reward_scale: float = 1.0
+    # Divide rewards by the running std of the discounted return (DPPO), so the critic's targets stay near
+    # unit size whatever the env's reward scale.
+    running_reward_scale: bool = True
 
     # ---- Objective
     # `ppo`: clipped surrogate over the denoising chain + regulariser; `bc_only`: the regulariser alone.
     objective: str = "ppo"
-    # Weight of the PPO term (0 is the same as objective=bc_only).
-    ppo_weight: float = 1.0
-    # `whiten`: per-batch whitened chunk reward (DDPO, the SODP default); `gae`: GAE over chunks + critic.
-    advantage: str = "whiten"
-    # Discount per chunk for gae.
+    # `gae`: GAE over chunks with a state critic (DPPO); `whiten`: the per-batch whitened chunk reward alone
+    # (DDPO's one-step advantage: no return, no baseline).
+    advantage: str = "gae"
+    # Discount per chunk (gae, and the running reward scale).
     gamma: float = 0.99
     # GAE lambda.
     gae_lambda: float = 0.95
     # Hidden width of the state critic (gae only).
     critic_hidden_dim: int = 256
-    # Learning rate of the critic (gae only).
+    # Learning rate of the critic (gae only; its own optimizer and gradient clip).
     critic_lr: float = 1e-3
-    # Weight of the critic's squared-error loss (gae only).
-    value_coef: float = 0.5
-    # PPO clip range of the per-denoising-step ratio (DPPO clips tightly: each step's ratio is sharp).
+    # First fine-tune iterations that train the critic only (the planner is not updated), so that the first
+    # advantages come from a fitted baseline.
+    critic_warmup_iterations: int = 2
+    # PPO clip range of the per-denoising-step ratio at the last denoising step.
     clip_eps: float = 0.01
-    # PPO ratio from the log-prob `mean` over the chunk's H x A dims (DPPO; clip_eps is then per dimension)
-    # or their `sum` (the exact chain probability; the ratio is H x A times sharper in log space).
+    # Clip range at the noisiest fine-tuned step; the steps in between interpolate exponentially (DPPO:
+    # early steps' ratios are sharp). None = clip_eps at every step.
+    clip_eps_base: float | None = None
+    # Rate of that exponential interpolation.
+    clip_eps_rate: float = 3.0
+    # Advantage discount per denoising step: step i of K' (noisiest first) is weighted gamma^(K'-1-i) (DPPO).
+    gamma_denoising: float = 0.99
+    # Which actions of the chunk the PPO ratio is over: `executed` (the n_action_steps that run in the env,
+    # as DPPO) or `chunk` (all horizon steps).
+    logprob_actions: str = "executed"
+    # PPO ratio from the log-prob `mean` over those dims (DPPO; clip_eps is then per dimension) or their
+    # `sum` (the exact probability; the ratio is that many times sharper in log space).
     logprob_reduction: str = "mean"
-    # Per-denoising-step std floor of the sampler during fine-tuning (overrides --policy.chain_min_std).
-    min_std: float = 0.1
     # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
     # A PPO-only speed knob: with reg=bc the BC gains then reach only those K' steps (warned at start).
     ft_denoising_steps: int | None = None
     # Passes over each iteration's rollout batch.
-    update_epochs: int = 5
+    update_epochs: int = 10
     # Rollout samples (chunks) per gradient step.
-    minibatch_size: int = 256
+    minibatch_size: int = 250
     # Adam learning rate of the planner.
     lr: float = 1e-4
-    # Gradient-norm clip (planner and critic together).
+    # Gradient-norm clip, applied to the planner and to the critic apart (a large critic gradient must not
+    # shrink the planner's step).
     max_grad_norm: float = 1.0
     # Stop an iteration's epochs early when approx-KL exceeds this (None = never).
     target_kl: float | None = None
@@ -95,10 +115,20 @@ class FinetuneConfig:
     reg: str = "bc"
     # lambda, the weight of the regulariser.
     bc_weight: float = 1.0
+    # `joint`: the regulariser is added to the PPO loss at every minibatch step (SODP's L_imp + lambda L_BC);
+    # `after`: it takes as many steps of its own after the PPO epochs, so that it does not move the policy
+    # inside PPO's trust region.
+    reg_timing: str = "joint"
     # Samples per regulariser batch (bc and pretrain); None = minibatch_size.
     reg_batch_size: int | None = None
-    # Rollouts of the pre-trained planner that seed the target buffer (successful ones are kept).
+    # Rollouts of the pre-trained planner that seed the target buffer (successful ones are kept); 0 = none.
     n_init_episodes: int = 10
+    # While the target buffer is still empty after n_init_episodes (> 0), seeding goes on until it holds a
+    # success or this many seeding episodes have run.
+    max_init_episodes: int = 40
+    # A successful episode joins the target buffer up to its first successful chunk (what led to the
+    # success), instead of whole (full-length training episodes go on after a success).
+    target_until_success: bool = False
     # Capacity of the target buffer in (observation window, chunk) pairs, FIFO.
     target_size: int = 50_000
     # Pre-training dataset for reg=pretrain.
@@ -128,13 +158,17 @@ class FinetuneConfig:
             raise ValueError(
                 f"--finetune.logprob_reduction must be 'mean' or 'sum', got '{self.logprob_reduction}'."
             )
+        if self.logprob_actions not in LOGPROB_ACTIONS:
+            raise ValueError(
+                f"--finetune.logprob_actions must be one of {LOGPROB_ACTIONS}, got '{self.logprob_actions}'."
+            )
+        if self.reg_timing not in REG_TIMINGS:
+            raise ValueError(f"--finetune.reg_timing must be one of {REG_TIMINGS}, got '{self.reg_timing}'.")
         if self.reg not in REGULARISERS:
             raise ValueError(f"--finetune.reg must be one of {REGULARISERS}, got '{self.reg}'.")
-        if self.objective == "bc_only":
-            self.ppo_weight = 0.0
-        if self.ppo_weight == 0.0 and (self.reg == "none" or self.bc_weight == 0.0):
+        if self.objective == "bc_only" and (self.reg == "none" or self.bc_weight == 0.0):
             raise ValueError(
-                "Nothing to optimise: ppo_weight=0 (bc_only) needs a regulariser with bc_weight > 0."
+                "Nothing to optimise: --finetune.objective=bc_only needs a regulariser with bc_weight > 0."
             )
         if self.reg == "pretrain" and not self.pretrain_dataset.root:
             raise ValueError(
@@ -150,24 +184,40 @@ class FinetuneConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"--finetune.{name} must be >= 1, got {getattr(self, name)}.")
-        if self.n_init_episodes < 0:
-            raise ValueError(f"--finetune.n_init_episodes must be >= 0, got {self.n_init_episodes}.")
-        if not 0.0 < self.clip_eps < 1.0:
-            raise ValueError(f"--finetune.clip_eps must be in (0, 1), got {self.clip_eps}.")
-        if self.min_std <= 0:
-            raise ValueError(f"--finetune.min_std must be > 0 (PPO needs log-probs), got {self.min_std}.")
+        for name in ("n_init_episodes", "critic_warmup_iterations"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--finetune.{name} must be >= 0, got {getattr(self, name)}.")
+        if self.max_init_episodes < self.n_init_episodes:
+            raise ValueError(
+                f"--finetune.max_init_episodes ({self.max_init_episodes}) must be >= n_init_episodes "
+                f"({self.n_init_episodes})."
+            )
+        for name in ("clip_eps", "clip_eps_base"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 < value < 1.0:
+                raise ValueError(f"--finetune.{name} must be in (0, 1), got {value}.")
+        for name in ("gamma", "gae_lambda", "gamma_denoising"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"--finetune.{name} must be in [0, 1], got {getattr(self, name)}.")
         if self.ft_denoising_steps is not None and self.ft_denoising_steps < 1:
             raise ValueError(f"--finetune.ft_denoising_steps must be >= 1, got {self.ft_denoising_steps}.")
+
+    @property
+    def uses_ppo(self) -> bool:
+        return self.objective == "ppo"
 
     @property
     def uses_target_buffer(self) -> bool:
         return self.reg == "bc"
 
+    @property
+    def uses_critic(self) -> bool:
+        return self.uses_ppo and self.advantage == "gae"
+
 
 def partial_chain_bc_warning(ft: FinetuneConfig, num_inference_steps: int) -> str | None:
     """BC trains the fine-tuned copy at every noise level, but with K' < all steps the frozen planner still
-    runs the first ones: most of what BC learns never reaches the actions (eval/README.md, drawer-close:
-    +10 points in 100k env steps at K' = 2 of 10 vs +70 with all steps)."""
+    runs the first ones: most of what BC learns never reaches the actions (measured: eval/README.md)."""
     k = ft.ft_denoising_steps
     if ft.reg == "bc" and k is not None and k < num_inference_steps:
         return (
@@ -235,9 +285,16 @@ class FinetunePipelineConfig:
     def validate(self) -> None:
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
+        require_finetune_env(self.env)
         if self.policy.type != "sodp":
             raise ValueError(
                 f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."
+            )
+        if self.policy.chain_min_std <= 0:
+            raise ValueError(
+                "--policy.chain_min_std (the sampler's per-denoising-step std floor in fine-tuning) must be "
+                "> 0: PPO needs the log-prob of the last step, whose DDIM variance is 0; got "
+                f"{self.policy.chain_min_std}."
             )
         if self.output_dir is None:
             raise ValueError("Give --output_dir=<run folder>.")

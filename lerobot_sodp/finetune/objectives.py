@@ -1,12 +1,15 @@
-"""The fine-tune objective (SODP.md §3): PPO's clipped surrogate at every fine-tuned denoising step,
-advantages from the chunk reward, and the regularisers `bc | kl | pretrain` (`none` adds nothing).
+"""The fine-tune objective (SODP.md §3): PPO's clipped surrogate at every fine-tuned denoising step, and the
+regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage.
 
 Small pure functions over tensors; the trainer composes them. The regularisers call the same functions as
 pre-training (`diffusion_loss`) and the sampler (`ddim_step_distribution`), so what is regularised is exactly
-what the policy samples from.
+what the policy samples from. Every term is a mean per action dimension (and per denoising step), so that
+lambda weighs them alike.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -14,70 +17,55 @@ from torch import Tensor, nn
 from lerobot_sodp import diffusion
 
 
+def denoising_clip_schedule(n_steps: int, clip_eps: float, clip_eps_base: float, rate: float) -> Tensor:
+    """PPO clip range per fine-tuned denoising step (noisiest first): from `clip_eps_base` at the noisiest
+    step up to `clip_eps` at the last one, exponentially in between (DPPO: early steps' ratios are sharp)."""
+    if n_steps == 1:
+        return torch.tensor([clip_eps])
+    t = torch.arange(n_steps, dtype=torch.float32) / (n_steps - 1)
+    return clip_eps_base + (clip_eps - clip_eps_base) * (torch.exp(rate * t) - 1) / (math.exp(rate) - 1)
+
+
+def denoising_discount(n_steps: int, gamma_denoising: float) -> Tensor:
+    """Advantage weight per fine-tuned denoising step (noisiest first): gamma_denoising^(K'-1-i), so the step
+    that makes the action counts fully and the noisy early ones less (DPPO's denoising-MDP discount)."""
+    return torch.tensor([gamma_denoising ** (n_steps - 1 - i) for i in range(n_steps)], dtype=torch.float32)
+
+
 def ppo_loss(
     new_log_probs: Tensor,
     old_log_probs: Tensor,
     advantages: Tensor,
-    clip_eps: float,
+    clip_eps: float | Tensor,
     log_prob_scale: float = 1.0,
+    step_weights: Tensor | None = None,
 ) -> tuple[Tensor, dict]:
-    """Clipped surrogate E_t mean_k max(-A_t rho_k, -A_t clip(rho_k, 1-eps, 1+eps)).
+    """Clipped surrogate E_t mean_k max(-A_tk rho_k, -A_tk clip(rho_k, 1-eps_k, 1+eps_k)).
 
     new/old_log_probs: (B, K') per fine-tuned denoising step; advantages: (B,), shared by all steps of a
-    chunk.
+    chunk, times `step_weights` (K',) when given; `clip_eps` a number or one per step (K',).
     Averaging over k (instead of the paper's sum) keeps the learning rate independent of K'.
-    `log_prob_scale` multiplies the log-ratio: 1 / (H * A) makes it the per-dimension mean log-ratio of the
-    chunk (DPPO's choice), so that `clip_eps` bounds a per-dimension ratio rather than one over H * A dims.
+    `log_prob_scale` multiplies the log-ratio: 1 / (number of dims) makes it the per-dimension mean log-ratio
+    of the chunk (DPPO's choice), so that `clip_eps` bounds a per-dimension ratio.
     """
     log_ratio = (new_log_probs - old_log_probs) * log_prob_scale
     ratio = log_ratio.exp()
     adv = advantages.unsqueeze(1)
-    surrogate = torch.maximum(-adv * ratio, -adv * ratio.clamp(1.0 - clip_eps, 1.0 + clip_eps))
+    if step_weights is not None:
+        adv = adv * step_weights.to(adv.device)
+    eps = torch.as_tensor(clip_eps, dtype=ratio.dtype, device=ratio.device)
+    surrogate = torch.maximum(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - eps, 1.0 + eps))
     loss = surrogate.mean()
     with torch.no_grad():
         stats = {
             # k3 estimator of KL(old || new) (Schulman), as CleanRL logs it.
             "approx_kl": ((ratio - 1.0) - log_ratio).mean().item(),
-            "clipfrac": ((ratio - 1.0).abs() > clip_eps).float().mean().item(),
+            "clipfrac": ((ratio - 1.0).abs() > eps).float().mean().item(),
             "ratio_mean": ratio.mean().item(),
             "ratio_min": ratio.min().item(),
             "ratio_max": ratio.max().item(),
         }
     return loss, stats
-
-
-def whiten(x: Tensor, eps: float = 1e-8) -> Tensor:
-    """Per-batch standardisation (DDPO's advantage for chunk rewards)."""
-    if x.numel() < 2:
-        return x - x.mean()
-    return (x - x.mean()) / (x.std() + eps)
-
-
-def gae(
-    rewards: Tensor, values: Tensor, dones: Tensor, next_value: Tensor, gamma: float, lam: float
-) -> tuple[Tensor, Tensor]:
-    """GAE over chunks, as CleanRL: rewards/values/dones (T, N) with dones[t] = the episode ended after
-    chunk t.
-
-    next_value (N,) bootstraps the episodes still running when the rollout ends. Returns (advantages,
-    returns).
-    """
-    n_steps = rewards.shape[0]
-    advantages = torch.zeros_like(rewards)
-    last = torch.zeros_like(next_value)
-    for t in reversed(range(n_steps)):
-        next_values = next_value if t == n_steps - 1 else values[t + 1]
-        not_done = 1.0 - dones[t].float()
-        delta = rewards[t] + gamma * next_values * not_done - values[t]
-        last = delta + gamma * lam * not_done * last
-        advantages[t] = last
-    return advantages, advantages + values
-
-
-def explained_variance(pred: Tensor, target: Tensor) -> float:
-    """1 - Var[target - pred] / Var[target]; nan when the target is constant."""
-    var = target.var()
-    return float("nan") if var == 0 else float(1.0 - (target - pred).var() / var)
 
 
 def bc_loss(policy, net, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
@@ -90,19 +78,20 @@ def bc_loss(policy, net, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
 def step_kl_to_reference(
     policy, net, ref_net, obs: dict[str, Tensor], chain: Tensor, step_indices: list[int]
 ) -> Tensor:
-    """Mean over samples of the per-step Gaussian KL(pi_theta || pi_ref) summed over the fine-tuned steps.
+    """Per-step Gaussian KL(pi_theta || pi_ref), a mean per action dimension over samples and fine-tuned steps
+    (the scale of the PPO term and of L_BC, so lambda means the same for every regulariser).
 
     Both step distributions share the std (it depends on the schedule only), so
-    KL = ||mu - mu_ref||^2 / (2 std^2).
+    KL = ||mu - mu_ref||^2 / (2 std^2), here divided by the H x A dims of the chunk.
     """
     cfg, schedule = policy.config, policy.schedule
-    steps = schedule.timesteps(cfg.num_inference_steps)
+    pairs = schedule.step_pairs(cfg.num_inference_steps)
     cond = policy.encode_observations(obs, net)
     with torch.no_grad():
         ref_cond = policy.encode_observations(obs, ref_net)
     total = torch.zeros(chain.shape[0], device=chain.device)
     for i in step_indices:
-        t, t_prev = steps[i], (steps[i + 1] if i + 1 < len(steps) else -1)
+        t, t_prev = pairs[i]
         x_t = chain[:, i]
         mean, std = diffusion.ddim_step_distribution(
             schedule, net.eps(x_t, t, cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
@@ -111,22 +100,19 @@ def step_kl_to_reference(
             ref_mean, _ = diffusion.ddim_step_distribution(
                 schedule, ref_net.eps(x_t, t, ref_cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
             )
-        total = total + (mean - ref_mean).pow(2).flatten(1).sum(dim=1) / (2.0 * std**2)
-    return total.mean()
+        total = total + (mean - ref_mean).pow(2).flatten(1).mean(dim=1) / (2.0 * std**2)
+    return total.mean() / len(step_indices)
 
 
 class StateCritic(nn.Module):
-    """V(s): MLP over the flattened normalised state windows (the `gae` advantage only)."""
+    """V(s): MLP over the flattened normalised state windows (the `gae` advantage only; DPPO's sizes)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int = 256):
+    def __init__(self, in_dim: int, hidden_dim: int = 256, n_layers: int = 3):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(in_dim, hidden_dim),
-            nn.Tanh(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.Tanh(),
-            nn.Linear(hidden_dim, 1),
-        )
+        layers: list[nn.Module] = []
+        for i in range(n_layers):
+            layers += [nn.Linear(in_dim if i == 0 else hidden_dim, hidden_dim), nn.Mish()]
+        self.net = nn.Sequential(*layers, nn.Linear(hidden_dim, 1))
 
     @staticmethod
     def features(obs: dict[str, Tensor], keys: list[str]) -> Tensor:

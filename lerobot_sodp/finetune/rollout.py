@@ -3,8 +3,9 @@
 Each env is wrapped in `ChunkEnv`, which executes a whole action chunk per call (one IPC round trip per chunk
 in an AsyncVectorEnv) and returns the policy's observation window: the last T_o observations, padded at reset
 by repeating the first one, exactly as `SODPPolicy.select_action`'s queues do. `ChunkEnv` also resets itself
-at the end of an episode and reports the episode's outcome in `info`, so every stored record is one clean
-chunk.
+at the end of an episode and reports the episode's outcome in `info` (terminated and truncated apart, with the
+window the episode ended on, which a time-limit truncation bootstraps from), so every stored record is one
+clean chunk.
 """
 
 from __future__ import annotations
@@ -70,17 +71,20 @@ class ChunkEnv(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._start_episode(obs)
-        return self._window(), self._info(info, 0.0, 0, False, False, False)
+        window = self._window()
+        return window, self._info(info, 0, False, False, False, window)
 
     def _info(
-        self, info: dict, reward: float, n: int, chunk_success: bool, terminated: bool, done: bool
+        self, info: dict, n: int, chunk_success: bool, terminated: bool, truncated: bool, final_window: dict
     ) -> dict:
         return {
             "is_success": bool(info.get("is_success", False)),
             "chunk_success": chunk_success,
             "chunk_env_steps": n,
             "terminated": terminated,
-            "episode_done": done,
+            "truncated": truncated and not terminated,
+            "episode_done": terminated or truncated,
+            "final_window": final_window,
             "episode_return": self._episode_return,
             "episode_success": self._episode_success,
             "episode_length": self._episode_length,
@@ -102,12 +106,15 @@ class ChunkEnv(gym.Wrapper):
         self._episode_return += total
         self._episode_length += n
         self._episode_success = self._episode_success or chunk_success
-        done = bool(terminated or truncated)
-        out_info = self._info(info, total, n, chunk_success, bool(terminated), done)
-        if done:  # reset here: the vector env never auto-resets, records stay one chunk each
+        final_window = self._window()
+        out_info = self._info(info, n, chunk_success, bool(terminated), bool(truncated), final_window)
+        if (
+            terminated or truncated
+        ):  # reset here: the vector env never auto-resets, records stay one chunk each
             obs, _ = self.env.reset()
             self._start_episode(obs)
-        return self._window(), total, False, False, out_info
+            return self._window(), total, False, False, out_info
+        return final_window, total, False, False, out_info
 
 
 def make_chunk_vector_env(
@@ -193,9 +200,8 @@ class EnvGroups:
     """The training envs as `n_groups` vector envs of near-equal size, stepped in turn.
 
     While one group's workers execute their chunks, the learner samples the next group's chunks, so a
-    rollout tends to max(policy, env) rather than their sum when the envs leave a core free; on the 2-core
-    dev machine, where 16 env workers fill both cores, it gains 3-7% (eval/README.md). Env i of the rollout
-    is env i - offset of its group.
+    rollout tends to max(policy, env) rather than their sum when the envs leave a core free (its gain on
+    the dev machine: eval/README.md). Env i of the rollout is env i - offset of its group.
     """
 
     def __init__(self, make_vec: Callable[[int], gym.vector.VectorEnv], n_envs: int, n_groups: int):
@@ -247,10 +253,12 @@ class RolloutStorage:
     chains: Tensor  # [T, N, S+1, H, A] denoising chains, chains[:, :, 0] = a^K, chains[:, :, -1] = a^0
     log_probs: Tensor  # [T, N, K'] old log-probs at the fine-tuned denoising steps
     rewards: Tensor  # [T, N] chunk reward: sum of env rewards over the executed steps
-    dones: Tensor  # [T, N] the episode ended during this chunk
+    terminated: Tensor  # [T, N] the episode truly ended during this chunk (the return stops)
+    truncated: Tensor  # [T, N] the episode hit its time limit during this chunk (the return goes on)
     chunk_success: Tensor  # [T, N] some step of this chunk succeeded
     env_steps: Tensor  # [T, N] env steps executed by this chunk (< n_action_steps at episode ends)
     next_obs: dict[str, Tensor]  # next_obs[k][N, T_o, ...] windows after the last chunk (critic bootstrap)
+    final_obs: dict[str, Tensor]  # final_obs[k][T, N, T_o, ...] the window a truncated episode ended on
 
     @classmethod
     def allocate(
@@ -261,22 +269,22 @@ class RolloutStorage:
             chains=torch.zeros((n_steps, n_envs, *chain_shape)),
             log_probs=torch.zeros((n_steps, n_envs, n_ft_steps)),
             rewards=torch.zeros((n_steps, n_envs)),
-            dones=torch.zeros((n_steps, n_envs), dtype=torch.bool),
+            terminated=torch.zeros((n_steps, n_envs), dtype=torch.bool),
+            truncated=torch.zeros((n_steps, n_envs), dtype=torch.bool),
             chunk_success=torch.zeros((n_steps, n_envs), dtype=torch.bool),
             env_steps=torch.zeros((n_steps, n_envs), dtype=torch.long),
             next_obs={k: torch.zeros((n_envs, *s)) for k, s in obs_shapes.items()},
+            final_obs={k: torch.zeros((n_steps, n_envs, *s)) for k, s in obs_shapes.items()},
         )
 
     @property
     def n_steps(self) -> int:
         return self.rewards.shape[0]
 
-
-def executed_actions(chunks: Tensor, n_obs_steps: int, n_action_steps: int) -> Tensor:
-    """The executed part of a chunk: it starts at the oldest observation step (Diffusion Policy
-    convention)."""
-    start = n_obs_steps - 1
-    return chunks[:, start : start + n_action_steps]
+    @property
+    def dones(self) -> Tensor:
+        """[T, N] the episode ended during this chunk, either way."""
+        return self.terminated | self.truncated
 
 
 @torch.no_grad()
@@ -306,9 +314,16 @@ def collect(
         raw, reward, _, _, info = vec_step_wait(envs.groups[g], timeout)
         sl = envs.slices[g]
         storage.rewards[t, sl] = torch.as_tensor(reward, dtype=torch.float32)
-        storage.dones[t, sl] = torch.as_tensor(info["episode_done"])
+        storage.terminated[t, sl] = torch.as_tensor(info["terminated"])
+        storage.truncated[t, sl] = torch.as_tensor(info["truncated"])
         storage.chunk_success[t, sl] = torch.as_tensor(info["chunk_success"])
         storage.env_steps[t, sl] = torch.as_tensor(info["chunk_env_steps"])
+        ended = np.flatnonzero(info["truncated"])
+        if len(ended):  # the vector env's info also holds `_<key>` masks: drop them
+            windows = {k: v[ended] for k, v in info["final_window"].items() if not k.startswith("_")}
+            final = adapter(windows)
+            for k in storage.final_obs:
+                storage.final_obs[k][t, torch.as_tensor(sl.start + ended)] = final[k].cpu()
         for e in np.flatnonzero(info["episode_done"]):
             episodes.append(
                 {
@@ -329,7 +344,7 @@ def collect(
                     in_flight[g] = False
                     finish(g, t - 1)
                 chains, log_probs = chain.sample(obs[g])
-                actions = postprocessor(executed_actions(chains[:, -1], cfg.n_obs_steps, cfg.n_action_steps))
+                actions = postprocessor(chains[:, -1, cfg.executed_slice])
                 vec_step_async(vec, actions.cpu().numpy())
                 in_flight[g] = True
                 for k in storage.obs:

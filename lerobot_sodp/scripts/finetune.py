@@ -22,7 +22,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.utils import init_logging
 
 import lerobot_sodp  # noqa: F401  (registers sodp, metaworld_state, adroit)
-import lerobot_sodp.finetune.toy_env  # noqa: F401  (registers sodp_toy_target)
+import lerobot_sodp.envs.toy_target  # noqa: F401  (registers sodp_toy_target, the test env)
 from lerobot_sodp.finetune.config import FinetunePipelineConfig
 from lerobot_sodp.finetune.launch import relaunch_cpu_processes, single_process_cpu_launch_warning
 

@@ -18,6 +18,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_sodp.constants import ACTION, OBS_STATE
+from lerobot_sodp.envs.base import FinetuneEnvConfig
 
 
 class ToyTargetEnv(gym.Env):
@@ -30,6 +31,7 @@ class ToyTargetEnv(gym.Env):
         target: float = 0.5,
         success_distance: float = 0.5,
         episode_length: int = 16,
+        terminate_on_success: bool = True,
         crash_at_step: int | None = None,
         crash_marker: str | None = None,
     ):
@@ -39,6 +41,7 @@ class ToyTargetEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
         self.target = np.full(action_dim, target, dtype=np.float32)
         self.success_distance = success_distance
+        self.terminate_on_success = terminate_on_success
         self._max_episode_steps = episode_length
         self.crash_at_step, self.crash_marker = crash_at_step, crash_marker
         self._steps, self._total_steps = 0, 0
@@ -70,7 +73,8 @@ class ToyTargetEnv(gym.Env):
         distance = float(np.linalg.norm(np.asarray(action, dtype=np.float32) - self.target))
         success = distance < self.success_distance
         truncated = self._steps >= self._max_episode_steps
-        return self._obs(), -distance, success, truncated, {"is_success": success}
+        terminated = success and self.terminate_on_success
+        return self._obs(), -distance, terminated, truncated, {"is_success": success}
 
     def render(self) -> np.ndarray:
         return np.zeros((8, 8, 3), dtype=np.uint8)
@@ -82,7 +86,7 @@ def _make_toy(kwargs: dict) -> ToyTargetEnv:
 
 @EnvConfig.register_subclass("sodp_toy_target")
 @dataclass
-class ToyTargetEnvConfig(EnvConfig):
+class ToyTargetEnvConfig(FinetuneEnvConfig):
     # Only one task; the name is a label.
     task: str = "toy"
     fps: int = 10
@@ -91,10 +95,12 @@ class ToyTargetEnvConfig(EnvConfig):
     action_dim: int = 4
     # Every coordinate of the hidden target action (in env units).
     target: float = 0.5
-    # A step succeeds (and the episode ends) when ||a - target|| is below this.
+    # A step succeeds when ||a - target|| is below this.
     success_distance: float = 0.5
     # Steps per episode.
     episode_length: int = 16
+    # End the episode at the first success.
+    terminate_on_success: bool = True
     # Kill the worker process at this env step, once (needs crash_marker); None = never.
     crash_at_step: int | None = None
     # File created by the first crash, so that the restarted worker does not crash again.
@@ -116,6 +122,7 @@ class ToyTargetEnvConfig(EnvConfig):
             "target": self.target,
             "success_distance": self.success_distance,
             "episode_length": self.episode_length,
+            "terminate_on_success": self.terminate_on_success,
             "crash_at_step": self.crash_at_step,
             "crash_marker": self.crash_marker,
         }
@@ -123,5 +130,10 @@ class ToyTargetEnvConfig(EnvConfig):
     def task_names(self) -> list[str]:
         return [self.task]
 
-    def make_single_env(self, task: str | None = None) -> gym.Env:
-        return ToyTargetEnv(**self.gym_kwargs)
+    def make_single_env(
+        self, task: str | None = None, *, terminate_on_success: bool | None = None
+    ) -> gym.Env:
+        kwargs = self.gym_kwargs
+        if terminate_on_success is not None:
+            kwargs["terminate_on_success"] = terminate_on_success
+        return ToyTargetEnv(**kwargs)

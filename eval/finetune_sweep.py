@@ -1,0 +1,272 @@
+"""Fine-tune settings or regularisers side by side, over tasks and seeds, scored by lerobot-eval (issue 11).
+
+    .venv/bin/python eval/finetune_sweep.py --policy_path=CKPT --tasks=reach-v3,drawer-close-v3 \
+        --seeds=0,1,2 --arm 'bc=--finetune.reg=bc' --arm 'none=--finetune.reg=none' \
+        --arm 'bc_only=--finetune.reg=bc --finetune.objective=bc_only' \
+        --results_dir=eval/results/rl_finetune [--total_env_steps=150000] [-- flags for every run]
+
+Each arm is a name and the lerobot-sodp-finetune flags that make it (on top of the flags after `--`); every
+(arm, task, seed) is one fine-tune run and one lerobot-eval of its final checkpoint (deterministic DDIM,
+`--eval_episodes` episodes from a fixed seed), and the pre-trained planner is evaluated on each task the same
+way. Runs are cached steps (eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or
+extended sweep continues where it stopped; at most `--parallel` run at once (each fine-tune uses one learner
+thread plus its env workers). Writes `<results_dir>/results.json`, `report.md` (mean ± std over seeds,
+change from the pre-trained planner, and each pair of arms compared on the mean over tasks with 2-standard-
+error bounds) and `curve_<task>.png` (in-training evaluation success against env steps, mean over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from reproduce_lib.report import compare, fmt_cell, md_table, mean_std  # noqa: E402
+from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
+
+from lerobot_sodp.finetune.metrics import read_metrics  # noqa: E402
+
+BIN = Path(sys.executable).parent
+
+
+def parse_arm(spec: str) -> tuple[str, list[str]]:
+    name, sep, flags = spec.partition("=")
+    if not sep or not name.strip() or not name.replace("_", "").replace("-", "").isalnum():
+        raise SystemExit(f"--arm must be NAME=FLAGS with a plain name, got {spec!r}")
+    return name.strip(), shlex.split(flags)
+
+
+def run_env() -> dict[str, str]:
+    return {
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_OFFLINE": "1",
+    }
+
+
+def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path) -> Step:
+    cmd = [
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=metaworld_state",
+        f"--env.task={task}",
+        f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_episodes}",
+        "--eval.use_async_envs=false", "--env.render_size=64", "--env.render_frames=false",
+        "--policy.device=cpu", f"--seed={args.eval_seed}", f"--output_dir={step_dir(work, name) / 'out'}",
+    ]  # fmt: skip
+    return Step(name, cmd, deps=deps, env=run_env(), meta={"kind": "eval", "task": task})
+
+
+def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path) -> list[Step]:
+    steps = []
+    for task in args.tasks:
+        steps.append(eval_step(f"eval_pretrained_{task}", Path(args.policy_path), task, args, (), work))
+    for seed in args.seeds:
+        for task in args.tasks:
+            for arm, flags in arms.items():
+                name = f"ft_{arm}_{task}_seed{seed}"
+                out = step_dir(work, name) / "out"
+                cmd = [
+                    str(BIN / "lerobot-sodp-finetune"), f"--policy.path={args.policy_path}",
+                    "--env.type=metaworld_state", f"--env.task={task}",
+                    f"--finetune.total_env_steps={args.total_env_steps}",
+                    f"--finetune.n_eval_episodes={args.curve_episodes}",
+                    f"--finetune.eval_freq={args.curve_every}", "--finetune.torch_threads=1",
+                    "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}", *common, *flags,
+                ]  # fmt: skip
+                meta = {"kind": "finetune", "arm": arm, "task": task, "seed": seed}
+                steps.append(Step(name, cmd, env=run_env(), meta=meta))
+                ckpt = out / "checkpoints" / "last" / "pretrained_model"
+                steps.append(eval_step(f"eval_{name}", ckpt, task, args, (name,), work))
+    return steps
+
+
+def success(work: Path, eval_name: str, task: str) -> float | None:
+    info = step_dir(work, eval_name) / "out" / "eval_info.json"
+    if not (read_done(work, eval_name) and info.exists()):
+        return None
+    return float(json.loads(info.read_text())["per_group"][task]["pc_success"])
+
+
+def collect_results(args, arms: dict[str, list[str]], work: Path) -> dict:
+    results: dict = {"pretrained": {}, "arms": {a: {} for a in arms}, "curves": {}, "wall_min": {}}
+    for task in args.tasks:
+        v = success(work, f"eval_pretrained_{task}", task)
+        if v is not None:
+            results["pretrained"][task] = [v]
+    for arm in arms:
+        for task in args.tasks:
+            for seed in args.seeds:
+                name = f"ft_{arm}_{task}_seed{seed}"
+                v = success(work, f"eval_{name}", task)
+                if v is None:
+                    continue
+                results["arms"][arm].setdefault(task, []).append(v)
+                rows = read_metrics(step_dir(work, name) / "out" / "metrics.csv")
+                curve = [
+                    (int(r["env_steps"]), 100 * float(r["eval_success_rate"]))
+                    for r in rows
+                    if r["eval_success_rate"] != ""
+                ]
+                reg_updates = sum(int(r["reg_updates"] or 0) for r in rows if r["phase"] == "train")
+                results["curves"].setdefault(arm, {}).setdefault(task, {})[str(seed)] = curve
+                results.setdefault("reg_updates", {}).setdefault(arm, {}).setdefault(task, {})[str(seed)] = (
+                    reg_updates
+                )
+                done = read_done(work, name)
+                results["wall_min"].setdefault(arm, []).append(round(done["wall_s"] / 60, 1))
+    return results
+
+
+def plot_curves(results: dict, tasks: list[str], out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    paths = []
+    for task in tasks:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for arm, per_task in results["curves"].items():
+            seeds = list(per_task.get(task, {}).values())
+            if not seeds:
+                continue
+            n = min(len(c) for c in seeds)
+            xs = np.array([p[0] for p in seeds[0][:n]])
+            ys = np.array([[p[1] for p in c[:n]] for c in seeds])
+            line = ax.plot(xs, ys.mean(0), "o-", label=f"{arm} ({len(seeds)} seeds)")[0]
+            if len(seeds) > 1:
+                ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+        ax.set_xlabel("fine-tune env steps")
+        ax.set_ylabel("success % (in-training evaluation)")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+        ax.set_title(f"{task}: mean over seeds, band = min..max")
+        fig.tight_layout()
+        path = out_dir / f"curve_{task}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _mean_over_tasks(numbers: dict[str, list[float]], tasks: list[str]) -> str:
+    if not all(numbers.get(t) for t in tasks):
+        return "-"
+    return f"{sum(mean_std(numbers[t])[0] for t in tasks) / len(tasks):.1f}"
+
+
+def write_report(args, arms: dict[str, list[str]], common: list[str], results: dict, out_dir: Path) -> Path:
+    tasks = args.tasks
+    header = ["arm", *tasks, "mean", "change from pre-trained"]
+    pre = results["pretrained"]
+    rows = [["pre-trained", *[fmt_cell(pre.get(t)) for t in tasks], _mean_over_tasks(pre, tasks), ""]]
+    for arm in arms:
+        nums = results["arms"][arm]
+        cells = []
+        for t in tasks:
+            cell = fmt_cell(nums.get(t))
+            no_op = [s for s, n in results.get("reg_updates", {}).get(arm, {}).get(t, {}).items() if n == 0]
+            if "bc_only" in arm and no_op:
+                cell += f" (no-op: regulariser never applied, seeds {','.join(no_op)})"
+            cells.append(cell)
+        mean = _mean_over_tasks(nums, tasks)
+        base = _mean_over_tasks(pre, tasks)
+        change = f"{float(mean) - float(base):+.1f}" if "-" not in (mean, base) else "-"
+        rows.append([arm, *cells, mean, change])
+    names = list(arms)
+    verdicts = [
+        compare(f"{a} > {b}", results["arms"][a], results["arms"][b], args.eval_episodes).text
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+    ]
+    verdicts += [
+        compare(f"{a} > pre-trained", results["arms"][a], pre, args.eval_episodes).text for a in names
+    ]
+    walls = {a: w for a, w in results["wall_min"].items() if w}
+    lines = [
+        f"# Fine-tune sweep: {', '.join(names)}",
+        "",
+        f"Planner `{args.policy_path}`; {args.total_env_steps} fine-tune env steps per run; seeds "
+        f"{','.join(map(str, args.seeds))}; lerobot-eval of each final checkpoint, {args.eval_episodes} "
+        f"episodes from seed {args.eval_seed} (deterministic DDIM). Success in %, mean ± std over seeds.",
+        "",
+        md_table(header, rows),
+        "",
+        "## Verdicts (2 standard errors: the larger of the seed spread's and the binomial one)",
+        "",
+        *[f"- {v}" for v in verdicts],
+        "",
+        "## Runs",
+        "",
+        f"Flags of every run: `{' '.join(common) or '(defaults)'}`",
+        "",
+        *[f"- `{a}`: `{' '.join(f) or '(no extra flags)'}`" for a, f in arms.items()],
+        "",
+        "Wall minutes per fine-tune run (two side by side on the 2 cores): "
+        + "; ".join(f"{a} {min(w)}-{max(w)}" for a, w in walls.items()),
+        "",
+        *[f"![{t}](curve_{t}.png)" for t in tasks],
+        "",
+    ]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    common = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy_path", required=True)
+    ap.add_argument("--tasks", required=True, type=lambda s: [t for t in s.split(",") if t])
+    ap.add_argument("--seeds", default="0", type=lambda s: [int(x) for x in s.split(",")])
+    ap.add_argument("--arm", action="append", required=True, help="NAME=FLAGS (repeat)")
+    ap.add_argument("--results_dir", required=True, type=Path)
+    ap.add_argument("--total_env_steps", type=int, default=150_000)
+    ap.add_argument("--eval_episodes", type=int, default=20)
+    ap.add_argument("--eval_seed", type=int, default=100_000)
+    ap.add_argument("--curve_episodes", type=int, default=10, help="in-training evaluation episodes")
+    ap.add_argument("--curve_every", type=int, default=4, help="in-training evaluation every N iterations")
+    ap.add_argument("--parallel", type=int, default=2)
+    ap.add_argument("--report_only", action="store_true")
+    args = ap.parse_args(argv)
+    arms = dict(parse_arm(a) for a in args.arm)
+    out_dir = args.results_dir
+    work = out_dir / "work"
+    start = time.time()
+    if not args.report_only:
+        status = run_steps(build_steps(args, arms, common, work), work, args.parallel, cwd=Path.cwd())
+        bad = sorted(n for n, s in status.items() if s in ("failed", "skipped"))
+        if bad:
+            print(f"{len(bad)} step(s) did not finish: {', '.join(bad)}")
+    results = collect_results(args, arms, work)
+    results.update(
+        policy_path=str(args.policy_path),
+        tasks=args.tasks,
+        seeds=args.seeds,
+        arm_flags=arms,
+        common_flags=common,
+        total_env_steps=args.total_env_steps,
+        eval_episodes=args.eval_episodes,
+    )
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot_curves(results, args.tasks, out_dir)
+    report = write_report(args, arms, common, results, out_dir)
+    print(report.read_text())
+    print(f"({(time.time() - start) / 60:.1f} min)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
