@@ -71,16 +71,21 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     p = rp.PRESETS["cpu-small"]
     plan = rp.build_plan(p, ("main",), tmp_path / "work")
     kinds = {k: len(plan.find(kind=k)) for k in ("sac", "data", "pretrain", "finetune", "eval")}
-    # SAC: the 4 data runs; the baseline is seed 0 only, which is the data run
-    assert p.ft_env_steps == p.sac_steps == 24_000
-    # fine-tunes: 3 tasks x 5 variants x 2 seeds from the multi-task planner + 3 x 2 SODP runs from the
-    # single-task planners
-    assert kinds == {"sac": 4, "data": 5, "pretrain": 4, "finetune": 30 + 6, "eval": 1 + 3 + 36 + 3}
+    # SAC: the 4 data runs and the 3 from-scratch baselines at the fine-tune budget (seed 0)
+    assert p.ft_env_steps == 100_000 and p.sac_steps == 24_000
+    # fine-tunes: SODP, PPO only and BC-only on 3 seeds, kl and pretrain on 2, x 3 tasks, from the multi-task
+    # planner; SODP from each single-task planner on 2 seeds
+    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 27 + 12 + 6, "eval": 1 + 3 + 45 + 3}
+    assert {s.meta["seed"] for s in plan.find(kind="finetune", variant="bc_only")} == {0, 1, 2}
+    assert {s.meta["seed"] for s in plan.find(kind="finetune", variant="kl")} == {0, 1}
+    # the core comparison runs first: every seed of bc, none and bc_only before any kl or pretrain run
+    order = [s.meta["variant"] for s in plan.steps.values() if s.meta["kind"] == "finetune"]
+    assert set(order[:27]) == {"bc", "none", "bc_only"}
     single = plan.planners["single-reach-v3"]
     assert plan.steps["ft_reach-v3_single-reach-v3_bc_seed1"].deps == (single.step,)
     # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
-    assert p.ft_total_env_steps_flag == 23_500
-    assert 5 * 4000 < p.ft_total_env_steps_flag <= 6 * 3990
+    assert p.ft_total_env_steps_flag == 99_500
+    assert 24 * 4000 < p.ft_total_env_steps_flag <= 25 * 3990
     # every dependency is a step of the plan, and pre-training waits for its data
     for s in plan.steps.values():
         assert all(d in plan.steps for d in s.deps)

@@ -168,36 +168,16 @@ class Smoke(Preset):
 
 @dataclass(frozen=True)
 class CpuSmall(Preset):
-    """Designed to finish in under 2 hours on 2 CPU cores (main table only).
+    """The main table at the paper's fine-tune budget (100k env steps per run) on 2 CPU cores.
 
-    Tasks: reach, drawer-close and button-press-topdown are fine-tuned (planners pre-trained on SAC first-half
-    buffers start in the 5-70% range on such tasks, eval/README.md "Learning effect"); push-v3 is pre-training
-    data only. Arithmetic in core-minutes (rates measured on the 2-core dev machine, eval/README.md):
-
-    - SAC data, 4 tasks x 24k steps at ~70 steps/s: 4 x 5.7 = 23
-    - SAC-from-scratch baseline, 24k env steps (the fine-tune budget), seeds 0 and 1: seed 0 with the same
-      budget *is* the data run (the same cached step); seed 1 adds 3 x 5.7 = 17
-    - conversion of 5 datasets (~40k transitions/s): 2
-    - pre-training: multi-task 5000 steps ~9 min on both cores = 18; single-task 3 x 2500 steps ~4.5 min each
-      on both cores = 27
-    - fine-tuning: 3 tasks x 5 variants x 2 seeds = 30 runs of 6 iterations x 8 envs x 500 = 24k env steps at
-      ~370 steps/s (one core each, two side by side) = 65 s, + target-buffer seeding (10 episodes, bc and
-      bc_only) ~10 s, + 3 in-training evaluations of 10 episodes ~25 s, + start-up ~15 s: 30 x ~110 s = 55
-    - lerobot-eval, 20 episodes each: 30 fine-tuned, 3 single-task and 1 multi-task (4 task groups) planners,
-      ~40 s each = 23; the SAC evaluator, 6 x ~15 s = 2
-
-    Measured (eval/results/cpu-small/report.md): fine-tunes took 2.1-4.7 min each (kl and pretrain the
-    slowest), not ~2; with the SAC baseline cut to seed 0 the run took 118 min wall on a machine that also ran
-    the test suite for part of it.
-
-    Total ~167 core-minutes = ~84 min on 2 cores perfectly packed, ~100 min with scheduling gaps
-    (lerobot-train takes both cores; the two fine-tunes of a pair rarely end together). Extra tables are not
-    in that budget: forgetting adds 30 lerobot-evals on 3 tasks (~30 core-min), lambda 6 fine-tune runs +
-    evals (~15), quality 3 pre-trainings + 18 fine-tunes + evals (~95), transfer 8 fine-tunes + evals (~20),
-    adroit (estimated, not run) 3 point-cloud SAC runs + 3 UNet pre-trainings + 6 fine-tunes + evals (~110).
-    The SODP runs from the single-task planners (multi vs single after fine-tuning) add 6 fine-tunes + evals
-    (~15).
-    """
+    Tasks: reach, drawer-close and button-press-topdown are fine-tuned (the multi-task planner pre-trained on
+    SAC first-half buffers starts low on them; button-press-topdown's first half holds no success at all);
+    push-v3 is pre-training data only. The issue's core comparison (SODP, BC-only, PPO alone) runs on 3
+    seeds, kl, pretrain and SODP from the single-task planners on 2. Cost in core-minutes (its measured
+    parts are in the report's cost table and eval/README.md): SAC data 4 x 6; the SAC-from-scratch baseline,
+    100k env steps on 3 tasks, 3 x ~25; pre-training 14 + 3 x 9; 45 fine-tunes of 25 iterations x 8 envs x
+    500 env steps, ~8 min each when two share the cores (~4 core-min each); 49 lerobot-evals of 20 episodes,
+    ~0.5 min each. About 4 hours on 2 cores."""
 
     name: str = "cpu-small"
     pretrain_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3", "button-press-topdown-v3", "push-v3")
@@ -205,10 +185,12 @@ class CpuSmall(Preset):
     sac_steps: int = 24_000
     pretrain_steps: int = 5000
     single_task_steps: int = 2500
-    ft_iterations: int = 6
-    # SAC from scratch: seed 0 only, which is the data run itself (a second seed would add ~27 core-minutes,
-    # and its fine-tune-table runs took 2.5-4 min each instead of the ~2 planned: see the report's costs).
+    ft_iterations: int = 25
+    seeds: tuple[int, ...] = (0, 1, 2)
+    ablation_seeds: tuple[int, ...] | None = (0, 1)
+    # SAC from scratch at the fine-tune budget: one seed (3 x 100k SAC steps is already ~75 core-minutes).
     sac_baseline_seeds: tuple[int, ...] | None = (0,)
+    ft_eval_freq: int = 5
 
 
 @dataclass(frozen=True)
