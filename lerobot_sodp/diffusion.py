@@ -72,6 +72,23 @@ class NoiseSchedule:
         steps = self.timesteps(num_steps)
         return list(zip(steps, [*steps[1:], -1], strict=True))
 
+    def step_distribution(
+        self, eps: Tensor, x_t: Tensor, t: int, t_prev: int, eta: float, min_std: float
+    ) -> tuple[Tensor, float]:
+        """Mean and std of pi(a^{t_prev} | a^t, s): the DDIM reverse step with stochasticity eta (Song et
+        al. 2021, eq. 12 for the mean, eq. 16 for sigma), its std floored at min_std. The one step that
+        sampling, the chain's log-probs and the KL regulariser share, as diffusers' schedulers keep one
+        `step()`."""
+        abar_t, abar_prev = self.abar(t), self.abar(t_prev)
+        x0 = (x_t - math.sqrt(1.0 - abar_t) * eps) / math.sqrt(abar_t)  # eq. 12, "predicted x_0"
+        if self.clip_sample:
+            x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
+        variance = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)  # eq. 16 / eta^2
+        sigma = eta * math.sqrt(max(variance, 0.0))
+        direction = math.sqrt(max(1.0 - abar_prev - sigma**2, 0.0)) * eps  # eq. 12, "direction to x_t"
+        mean = math.sqrt(abar_prev) * x0 + direction
+        return mean, max(sigma, min_std)
+
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""
         abar = self.alphas_cumprod.to(x0.device)[t].view(-1, *([1] * (x0.ndim - 1)))
@@ -97,21 +114,6 @@ def diffusion_loss(
         t = torch.randint(0, schedule.num_train_timesteps, (x0.shape[0],), device=x0.device)
     pred = eps_fn_batched(schedule.add_noise(x0, noise, t), t, cond)
     return (pred - noise).pow(2).flatten(1).mean(dim=1)
-
-
-def ddim_step_distribution(
-    schedule: NoiseSchedule, eps: Tensor, x_t: Tensor, t: int, t_prev: int, eta: float, min_std: float
-) -> tuple[Tensor, float]:
-    """Mean and std of pi(a^{t_prev} | a^t, s): DDIM with stochasticity eta, std floored at min_std."""
-    abar_t, abar_prev = schedule.abar(t), schedule.abar(t_prev)
-    x0 = (x_t - math.sqrt(1.0 - abar_t) * eps) / math.sqrt(abar_t)
-    if schedule.clip_sample:
-        x0 = x0.clamp(-schedule.clip_sample_range, schedule.clip_sample_range)
-    variance = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)
-    sigma = eta * math.sqrt(max(variance, 0.0))
-    direction = math.sqrt(max(1.0 - abar_prev - sigma**2, 0.0)) * eps
-    mean = math.sqrt(abar_prev) * x0 + direction
-    return mean, max(sigma, min_std)
 
 
 def gaussian_log_prob(x: Tensor, mean: Tensor, std: float, mask: Tensor | None = None) -> Tensor:
@@ -164,7 +166,7 @@ def sample(
     log_probs = []
     stochastic = max(eta, min_std) > 0
     for t, t_prev in schedule.step_pairs(num_steps):
-        mean, std = ddim_step_distribution(schedule, eps_fn(x, t, cond), x, t, t_prev, eta, min_std)
+        mean, std = schedule.step_distribution(eps_fn(x, t, cond), x, t, t_prev, eta, min_std)
         if std > 0:
             z = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             x = mean + std * z
@@ -209,6 +211,6 @@ def chain_log_probs(
     for i in indices:
         t, t_prev = pairs[i]
         x_t = chain[:, i]
-        mean, std = ddim_step_distribution(schedule, eps_fn(x_t, t, cond), x_t, t, t_prev, eta, min_std)
+        mean, std = schedule.step_distribution(eps_fn(x_t, t, cond), x_t, t, t_prev, eta, min_std)
         out.append(gaussian_log_prob(chain[:, i + 1], mean, std, log_prob_mask))
     return torch.stack(out, dim=1)

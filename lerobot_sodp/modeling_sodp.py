@@ -1,7 +1,9 @@
-"""SODPPolicy: LeRobot's contract (queues, select_action, forward, EMA) around the plain planner network.
+"""SODPPolicy (LeRobot's contract: queues, select_action, forward, EMA) around SODPPlanner, the plain
+`nn.Module` that owns the model: observation encoders, denoiser, noise schedule, the loss and sampling.
 
-The denoising-chain API (`sample_chain`, `chain_log_probs`) is what the RL fine-tuner uses; it shares every
-formula with inference through `lerobot_sodp.diffusion`.
+As in LeRobot's Diffusion Policy (`DiffusionPolicy` around `DiffusionModel`), the policy stays thin; the RL
+fine-tuner takes the planner itself (its denoising-chain API: `sample_chain`, `chain_log_probs`), which
+shares every formula with inference through `lerobot_sodp.diffusion`.
 """
 
 from __future__ import annotations
@@ -12,39 +14,148 @@ from collections import deque
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD
 from lerobot_sodp.diffusion import ChainSample, NoiseSchedule
-from lerobot_sodp.nets.planner import SODPNetwork
+from lerobot_sodp.nets.encoders import PointCloudEncoder, StateEncoder
+from lerobot_sodp.nets.mlp_denoiser import MLPDenoiser
+from lerobot_sodp.nets.unet1d import ConditionalUnet1D
 
 
-def build_network(config: SODPConfig) -> SODPNetwork:
-    feats = config.input_features
-    pc = config.pointcloud_feature
-    pc_dim = None
-    if pc is not None:
-        pc_dim = pc.shape[1] if config.pointcloud_use_rgb else 3
-    return SODPNetwork(
-        state_dims={k: feats[k].shape[0] for k in config.state_input_keys},
-        action_dim=config.action_feature.shape[0],
-        horizon=config.horizon,
-        n_obs_steps=config.n_obs_steps,
-        pointcloud_dim=pc_dim,
-        denoiser=config.denoiser,
-        state_encoder_dims=tuple(config.state_encoder_dims),
-        pointcloud_encoder_dims=tuple(config.pointcloud_encoder_dims),
-        pointcloud_out_dim=config.pointcloud_out_dim,
-        down_dims=tuple(config.down_dims),
-        kernel_size=config.kernel_size,
-        n_groups=config.n_groups,
-        time_embed_dim=config.diffusion_step_embed_dim,
-        film_scale=config.use_film_scale_modulation,
-        mlp_hidden_dim=config.mlp_hidden_dim,
-        mlp_n_layers=config.mlp_n_layers,
-    )
+class SODPPlanner(nn.Module):
+    """p(a^0 | s): a conditional diffusion model over action chunks, built from an SODPConfig alone.
+
+    `encode(batch)` turns the last T_o observations into the global condition; `eps(a_k, t, cond)` predicts
+    the noise; `loss` is L_pre (and L_BC); `sample` is inference; `sample_chain` / `chain_log_probs` are the
+    stochastic sampler's chain and its per-step log-probs, for RL fine-tuning.
+    """
+
+    def __init__(self, config: SODPConfig):
+        super().__init__()
+        self.config = config
+        feats = config.input_features
+        self.state_keys = list(config.state_input_keys)
+        # One encoder per vector input, keyed by position (module names cannot hold dots).
+        self.state_encoders = nn.ModuleList(
+            [StateEncoder(feats[k].shape[0], tuple(config.state_encoder_dims)) for k in self.state_keys]
+        )
+        pc = config.pointcloud_feature
+        self.pointcloud_encoder = None
+        if pc is not None:
+            pc_dim = pc.shape[1] if config.pointcloud_use_rgb else 3
+            self.pointcloud_encoder = PointCloudEncoder(
+                pc_dim, tuple(config.pointcloud_encoder_dims), config.pointcloud_out_dim
+            )
+        per_step = sum(e.out_dim for e in self.state_encoders)
+        per_step += self.pointcloud_encoder.out_dim if self.pointcloud_encoder is not None else 0
+        self.cond_dim = per_step * config.n_obs_steps
+        action_dim = config.action_feature.shape[0]
+        if config.denoiser == "unet":
+            self.denoiser = ConditionalUnet1D(
+                action_dim, self.cond_dim, tuple(config.down_dims), config.kernel_size, config.n_groups,
+                config.diffusion_step_embed_dim, config.use_film_scale_modulation,
+            )  # fmt: skip
+        else:
+            self.denoiser = MLPDenoiser(
+                action_dim, config.horizon, self.cond_dim, config.mlp_hidden_dim, config.mlp_n_layers,
+                config.diffusion_step_embed_dim,
+            )  # fmt: skip
+        self.schedule = NoiseSchedule.from_config(config)
+
+    def __deepcopy__(self, memo: dict) -> SODPPlanner:
+        """Copies (EMA, the fine-tuner's frozen planner) share the config object: one source of settings."""
+        memo[id(self.config)] = self.config
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        for key, value in self.__dict__.items():
+            new.__dict__[key] = copy.deepcopy(value, memo)
+        return new
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        return self.config.horizon, self.config.action_feature.shape[0]
+
+    # ---- The network
+    def encode(self, batch: dict[str, Tensor]) -> Tensor:
+        """Normalised observation windows (B, T_o, ...) -> global condition (B, T_o * per-step features)."""
+        t_o = self.config.n_obs_steps
+        parts = []
+        for key, encoder in zip(self.state_keys, self.state_encoders, strict=True):
+            x = batch[key]
+            if x.ndim == 2 and t_o == 1:
+                x = x.unsqueeze(1)
+            if x.ndim != 3 or x.shape[1] != t_o:
+                raise ValueError(f"'{key}' must be (B, n_obs_steps={t_o}, S), got {tuple(x.shape)}")
+            parts.append(encoder(x))
+        if self.pointcloud_encoder is not None:
+            points = batch[OBS_POINTCLOUD]
+            if points.ndim == 3 and t_o == 1:
+                points = points.unsqueeze(1)
+            if points.ndim != 4 or points.shape[1] != t_o:
+                raise ValueError(
+                    f"'{OBS_POINTCLOUD}' must be (B, n_obs_steps={t_o}, N, D), got {tuple(points.shape)}"
+                )
+            if not self.config.pointcloud_use_rgb:
+                points = points[..., :3]
+            b, t = points.shape[:2]
+            parts.append(self.pointcloud_encoder(points.flatten(0, 1)).view(b, t, -1))
+        return torch.cat(parts, dim=-1).flatten(1)
+
+    def eps(self, sample: Tensor, t: int, cond: Tensor) -> Tensor:
+        """Per-step denoiser call for the sampler: one timestep for the whole batch."""
+        timesteps = torch.full((sample.shape[0],), t, device=sample.device, dtype=torch.long)
+        return self.denoiser(sample, timesteps, cond)
+
+    def eps_batched(self, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """Denoiser call with one timestep per sample (the loss)."""
+        return self.denoiser(sample, t, cond)
+
+    # ---- Loss and sampling
+    def loss(self, batch: dict[str, Tensor], actions: Tensor) -> Tensor:
+        """L_pre (= L_BC on the fine-tuner's target buffer): epsilon-prediction DDPM loss over the chunks."""
+        if actions.ndim != 3 or actions.shape[1] != self.config.horizon:
+            raise ValueError(
+                f"'{ACTION}' batch must be (B, horizon={self.config.horizon}, A), got {tuple(actions.shape)}"
+            )
+        return diffusion.diffusion_loss(self.eps_batched, actions, self.encode(batch), self.schedule).mean()
+
+    def sample(self, cond: Tensor, noise: Tensor | None = None) -> Tensor:
+        """Inference: DDIM with --policy.ddim_eta (0: deterministic given the initial noise) -> (B, H, A)."""
+        cfg = self.config
+        out = diffusion.sample(
+            self.eps, cond, self.schedule, shape=self.chunk_shape, num_steps=cfg.num_inference_steps,
+            eta=cfg.ddim_eta, noise=noise,
+        )  # fmt: skip
+        return out.actions
+
+    def sample_chain(
+        self, cond: Tensor, generator: torch.Generator | None = None, log_prob_mask: Tensor | None = None
+    ) -> ChainSample:
+        """The stochastic sampler (chain_eta, std floor chain_min_std): the chain a^K..a^0 and per-step
+        log-probs (over the dims `log_prob_mask` keeps, all by default)."""
+        cfg = self.config
+        return diffusion.sample(
+            self.eps, cond, self.schedule, shape=self.chunk_shape, num_steps=cfg.num_inference_steps,
+            eta=cfg.chain_eta, min_std=cfg.chain_min_std, generator=generator, record_chain=True,
+            log_prob_mask=log_prob_mask,
+        )  # fmt: skip
+
+    def chain_log_probs(
+        self,
+        cond: Tensor,
+        chain: Tensor,
+        step_indices: list[int] | None = None,
+        log_prob_mask: Tensor | None = None,
+    ) -> Tensor:
+        """Per-step log-probs (B, S) of a stored chain under the current weights."""
+        cfg = self.config
+        return diffusion.chain_log_probs(
+            self.eps, cond, chain, self.schedule, num_steps=cfg.num_inference_steps, eta=cfg.chain_eta,
+            min_std=cfg.chain_min_std, step_indices=step_indices, log_prob_mask=log_prob_mask,
+        )  # fmt: skip
 
 
 class SODPPolicy(PreTrainedPolicy):
@@ -55,13 +166,12 @@ class SODPPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.model = build_network(config)
+        self.model = SODPPlanner(config)
         self.ema_model = None
         if config.use_ema:
             self.ema_model = copy.deepcopy(self.model).requires_grad_(False)
         # Number of EMA updates so far; a buffer so that it survives save/load and resume.
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
-        self.schedule = NoiseSchedule.from_config(config)
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -83,7 +193,7 @@ class SODPPolicy(PreTrainedPolicy):
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
     @property
-    def inference_net(self) -> SODPNetwork:
+    def inference_net(self) -> SODPPlanner:
         """EMA weights when enabled (as Diffusion Policy evaluates), else the trained weights."""
         return self.ema_model if self.ema_model is not None else self.model
 
@@ -112,13 +222,7 @@ class SODPPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """L_pre: epsilon-prediction DDPM loss over the action chunk given the last T_o observations."""
-        actions = batch[ACTION]
-        if actions.ndim != 3 or actions.shape[1] != self.config.horizon:
-            raise ValueError(
-                f"'{ACTION}' batch must be (B, horizon={self.config.horizon}, A), got {tuple(actions.shape)}"
-            )
-        cond = self.encode_observations(batch, self.model)
-        loss = diffusion.diffusion_loss(self.model.eps_batched, actions, cond, self.schedule).mean()
+        loss = self.model.loss(batch, batch[ACTION])
         return loss, {"loss": loss.item()}
 
     @torch.no_grad()
@@ -131,17 +235,7 @@ class SODPPolicy(PreTrainedPolicy):
         if any(len(self._queues[k]) > 0 for k in self.observation_keys):
             batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.observation_keys}
         net = self.inference_net
-        cond = self.encode_observations(batch, net)
-        result = diffusion.sample(
-            net.eps,
-            cond,
-            self.schedule,
-            shape=(self.config.horizon, self.config.action_feature.shape[0]),
-            num_steps=self.config.num_inference_steps,
-            eta=self.config.ddim_eta,
-            noise=noise,
-        )
-        return result.actions[:, self.config.executed_slice]
+        return net.sample(net.encode(batch), noise=noise)[:, self.config.executed_slice]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -152,74 +246,3 @@ class SODPPolicy(PreTrainedPolicy):
             actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
-
-    # ---- Observation encoding and the denoising-chain API -----------------------------------------------
-
-    def encode_observations(self, batch: dict[str, Tensor], net: SODPNetwork) -> Tensor:
-        """Normalised observation windows (B, T_o, ...) -> global condition (B, C)."""
-        t_o = self.config.n_obs_steps
-        states = {}
-        for key in self.config.state_input_keys:
-            x = batch[key]
-            if x.ndim == 2 and t_o == 1:
-                x = x.unsqueeze(1)
-            if x.ndim != 3 or x.shape[1] != t_o:
-                raise ValueError(f"'{key}' must be (B, n_obs_steps={t_o}, S), got {tuple(x.shape)}")
-            states[key] = x
-        points = None
-        if self.config.pointcloud_feature is not None:
-            points = batch[OBS_POINTCLOUD]
-            if points.ndim == 3 and t_o == 1:
-                points = points.unsqueeze(1)
-            if points.ndim != 4 or points.shape[1] != t_o:
-                raise ValueError(
-                    f"'{OBS_POINTCLOUD}' must be (B, n_obs_steps={t_o}, N, D), got {tuple(points.shape)}"
-                )
-            if not self.config.pointcloud_use_rgb:
-                points = points[..., :3]
-        return net.encode(states, points)
-
-    def sample_chain(
-        self,
-        cond: Tensor,
-        net: SODPNetwork | None = None,
-        generator: torch.Generator | None = None,
-        log_prob_mask: Tensor | None = None,
-    ) -> ChainSample:
-        """Sample chunks with the stochastic sampler, returning the chain a^K..a^0 and per-step log-probs
-        (over the dims `log_prob_mask` keeps, all by default)."""
-        net = net if net is not None else self.model
-        return diffusion.sample(
-            net.eps,
-            cond,
-            self.schedule,
-            shape=(self.config.horizon, self.config.action_feature.shape[0]),
-            num_steps=self.config.num_inference_steps,
-            eta=self.config.chain_eta,
-            min_std=self.config.chain_min_std,
-            generator=generator,
-            record_chain=True,
-            log_prob_mask=log_prob_mask,
-        )
-
-    def chain_log_probs(
-        self,
-        cond: Tensor,
-        chain: Tensor,
-        net: SODPNetwork | None = None,
-        step_indices: list[int] | None = None,
-        log_prob_mask: Tensor | None = None,
-    ) -> Tensor:
-        """Per-step log-probs (B, S) of a stored chain under the current weights of `net`."""
-        net = net if net is not None else self.model
-        return diffusion.chain_log_probs(
-            net.eps,
-            cond,
-            chain,
-            self.schedule,
-            num_steps=self.config.num_inference_steps,
-            eta=self.config.chain_eta,
-            min_std=self.config.chain_min_std,
-            step_indices=step_indices,
-            log_prob_mask=log_prob_mask,
-        )

@@ -7,7 +7,6 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_sodp import diffusion
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_STATE
 from lerobot_sodp.finetune import advantages as adv_lib
@@ -159,8 +158,8 @@ def test_executed_slice_mask_keeps_only_the_executed_actions(policy):
     mask = torch.zeros(cfg.horizon, 1)
     mask[cfg.executed_slice] = 1.0
     assert cfg.executed_slice == slice(cfg.n_obs_steps - 1, cfg.n_obs_steps - 1 + cfg.n_action_steps)
-    executed = FineTunedChain(policy, log_prob_mask=mask)
-    whole = FineTunedChain(policy)
+    executed = FineTunedChain(policy.model, log_prob_mask=mask)
+    whole = FineTunedChain(policy.model)
     assert (
         executed.log_prob_dims == cfg.n_action_steps * ACT_DIM
         and whole.log_prob_dims == cfg.horizon * ACT_DIM
@@ -179,7 +178,7 @@ def test_executed_slice_mask_keeps_only_the_executed_actions(policy):
 
 
 def test_ratio_is_one_before_the_first_update(policy):
-    chain = FineTunedChain(policy)
+    chain = FineTunedChain(policy.model)
     torch.manual_seed(1)
     obs = _obs(6, policy)
     chains, old = chain.sample(obs)
@@ -195,32 +194,28 @@ def test_bc_loss_equals_the_pretraining_loss(policy):
     torch.manual_seed(3)
     pre, _ = policy.forward(batch)
     torch.manual_seed(3)
-    bc = obj.bc_loss(policy, policy.model, {OBS_STATE: batch[OBS_STATE]}, batch[ACTION])
+    bc = obj.bc_loss(policy.model, {OBS_STATE: batch[OBS_STATE]}, batch[ACTION])
     assert bc.item() == pytest.approx(pre.item(), rel=1e-6)
 
 
 def test_kl_regulariser_is_zero_at_the_reference_and_pulls_back_after_drift(policy):
-    chain = FineTunedChain(policy)
+    chain = FineTunedChain(policy.model)
     obs = _obs(4, policy)
     chains, _ = chain.sample(obs)
-    kl0 = obj.step_kl_to_reference(policy, policy.model, chain.frozen, obs, chains, chain.ft_indices)
+    kl0 = obj.step_kl_to_reference(policy.model, chain.frozen, obs, chains, chain.ft_indices)
     assert kl0.item() == pytest.approx(0.0, abs=1e-8)
     _perturb(policy.model)
-    kl = obj.step_kl_to_reference(policy, policy.model, chain.frozen, obs, chains, chain.ft_indices)
+    kl = obj.step_kl_to_reference(policy.model, chain.frozen, obs, chains, chain.ft_indices)
     assert kl.item() > 0
     # its scale: a mean per action dim and per denoising step, like the PPO term and L_BC
     cfg = policy.config
-    cond, ref_cond = (
-        policy.encode_observations(obs, policy.model),
-        policy.encode_observations(obs, chain.frozen),
-    )
+    cond, ref_cond = policy.model.encode(obs), chain.frozen.encode(obs)
     by_hand = []
-    for i, (t, t_prev) in enumerate(policy.schedule.step_pairs(cfg.num_inference_steps)):
+    schedule = policy.model.schedule
+    for i, (t, t_prev) in enumerate(schedule.step_pairs(cfg.num_inference_steps)):
         x = chains[:, i]
         step = [
-            diffusion.ddim_step_distribution(
-                policy.schedule, net.eps(x, t, c), x, t, t_prev, cfg.chain_eta, cfg.chain_min_std
-            )
+            schedule.step_distribution(net.eps(x, t, c), x, t, t_prev, cfg.chain_eta, cfg.chain_min_std)
             for net, c in ((policy.model, cond), (chain.frozen, ref_cond))
         ]
         (mean, std), (ref_mean, _) = step
@@ -233,14 +228,14 @@ def test_kl_regulariser_is_zero_at_the_reference_and_pulls_back_after_drift(poli
 
 
 def test_ft_denoising_steps_runs_early_steps_with_the_frozen_copy(policy):
-    chain = FineTunedChain(policy, ft_denoising_steps=2)
+    chain = FineTunedChain(policy.model, ft_denoising_steps=2)
     assert chain.ft_indices == [8, 9] and chain.n_frozen_steps == 8
     _perturb(policy.model)  # the fine-tuned copy now differs from the frozen one
     obs = _obs(3, policy)
     torch.manual_seed(5)
     chains, log_probs = chain.sample(obs)
     torch.manual_seed(5)
-    frozen_only = policy.sample_chain(policy.encode_observations(obs, chain.frozen), net=chain.frozen).chain
+    frozen_only = chain.frozen.sample_chain(chain.frozen.encode(obs)).chain
     # same noise: a^K .. a^2 come from the frozen copy, the last two states from the fine-tuned one
     assert torch.equal(chains[:, :9], frozen_only[:, :9])
     assert not torch.allclose(chains[:, 10], frozen_only[:, 10])

@@ -48,9 +48,9 @@ def test_loss_falls_on_fixed_batch(denoiser):
     from lerobot_sodp import diffusion
 
     def loss_now():
-        cond = policy.encode_observations(batch, policy.model)
+        cond = policy.model.encode(batch)
         return diffusion.diffusion_loss(
-            policy.model.eps_batched, batch[ACTION], cond, policy.schedule, noise, t
+            policy.model.eps_batched, batch[ACTION], cond, policy.model.schedule, noise, t
         ).mean()
 
     first = loss_now().item()
@@ -98,13 +98,13 @@ def test_observation_window_pads_with_first_observation_then_slides():
     cfg = make_config(n_obs_steps=2, n_action_steps=1, horizon=8)
     policy = SODPPolicy(cfg).eval()
     seen = []
-    original = policy.encode_observations
+    original = policy.inference_net.encode
 
-    def spy(batch, net):
+    def spy(batch):
         seen.append(batch[OBS_STATE].clone())
-        return original(batch, net)
+        return original(batch)
 
-    policy.encode_observations = spy
+    policy.inference_net.encode = spy
     policy.select_action({OBS_STATE: torch.full((1, 39), 1.0)})
     policy.select_action({OBS_STATE: torch.full((1, 39), 2.0)})
     assert seen[0].shape == (1, 2, 39)
@@ -168,33 +168,32 @@ def test_ema_tracks_weights_and_is_used_for_inference():
 def test_chain_log_probs_agree_exactly_and_change_with_weights():
     cfg = make_config(chain_eta=1.0, chain_min_std=0.1)
     policy = SODPPolicy(cfg)
-    cond = policy.encode_observations({OBS_STATE: torch.randn(5, 2, 39)}, policy.model)
+    planner = policy.model
+    cond = planner.encode({OBS_STATE: torch.randn(5, 2, 39)})
     with torch.no_grad():
-        sample = policy.sample_chain(cond, generator=torch.Generator().manual_seed(0))
-        recomputed = policy.chain_log_probs(cond, sample.chain)
+        sample = planner.sample_chain(cond, generator=torch.Generator().manual_seed(0))
+        recomputed = planner.chain_log_probs(cond, sample.chain)
     steps = cfg.num_inference_steps
     assert sample.chain.shape == (5, steps + 1, cfg.horizon, 4)
     assert sample.log_probs.shape == (5, steps) and torch.isfinite(sample.log_probs).all()
     assert torch.equal(recomputed, sample.log_probs)
     assert torch.equal(sample.actions, sample.chain[:, -1])
     # A subset of steps gives the matching columns.
-    tail = policy.chain_log_probs(cond, sample.chain, step_indices=[steps - 2, steps - 1])
+    tail = planner.chain_log_probs(cond, sample.chain, step_indices=[steps - 2, steps - 1])
     assert torch.equal(tail, sample.log_probs[:, -2:])
     with torch.no_grad():
         for p in policy.model.parameters():
             p.mul_(1.1)
-        changed = policy.chain_log_probs(cond, sample.chain)
+        changed = planner.chain_log_probs(cond, sample.chain)
     assert not torch.allclose(changed, sample.log_probs)
 
 
 def test_std_floor_bounds_log_prob_of_last_step():
     """The last DDIM step has zero variance; the floor keeps it a proper Gaussian with std = min_std."""
-    from lerobot_sodp.diffusion import ddim_step_distribution
-
-    policy = SODPPolicy(make_config(chain_min_std=0.1))
+    schedule = SODPPolicy(make_config(chain_min_std=0.1)).model.schedule
     x = torch.randn(2, 8, 4)
-    _, std_last = ddim_step_distribution(policy.schedule, torch.zeros_like(x), x, 0, -1, eta=1.0, min_std=0.1)
-    _, std_mid = ddim_step_distribution(policy.schedule, torch.zeros_like(x), x, 90, 80, eta=1.0, min_std=0.1)
+    _, std_last = schedule.step_distribution(torch.zeros_like(x), x, 0, -1, eta=1.0, min_std=0.1)
+    _, std_mid = schedule.step_distribution(torch.zeros_like(x), x, 90, 80, eta=1.0, min_std=0.1)
     assert std_last == pytest.approx(0.1)
     assert std_mid > 0.1
 

@@ -1,10 +1,10 @@
 """Which network runs which denoising step (as DPPO makes explicit).
 
-`policy.model` is the fine-tuned copy; `frozen` is the pre-trained planner, never updated. With
-`ft_denoising_steps = K'`, the first S - K' steps of the S-step chain run `frozen` and only the last K' run
-(and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl` regulariser.
-`log_prob_mask` (H, 1) keeps only some steps of the chunk in the log-probs (the fine-tuner's default: the
-executed ones, the only ones the reward is evidence about).
+`model` (the policy's SODPPlanner) is the fine-tuned copy; `frozen` is the pre-trained planner, never
+updated. With `ft_denoising_steps = K'`, the first S - K' steps of the S-step chain run `frozen` and only the
+last K' run (and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl`
+regulariser. `log_prob_mask` (H, 1) keeps only some steps of the chunk in the log-probs (the fine-tuner's
+default: the executed ones, the only ones the reward is evidence about).
 """
 
 from __future__ import annotations
@@ -15,19 +15,20 @@ import torch
 from torch import Tensor
 
 from lerobot_sodp import diffusion
+from lerobot_sodp.modeling_sodp import SODPPlanner
 
 
 class FineTunedChain:
     def __init__(
         self,
-        policy,
+        model: SODPPlanner,
         ft_denoising_steps: int | None = None,
-        frozen=None,
+        frozen: SODPPlanner | None = None,
         log_prob_mask: Tensor | None = None,
     ):
-        self.policy = policy
+        self.model = model
         self.log_prob_mask = log_prob_mask
-        self.num_steps = policy.config.num_inference_steps
+        self.num_steps = model.config.num_inference_steps
         k_ft = self.num_steps if ft_denoising_steps is None else ft_denoising_steps
         if not 1 <= k_ft <= self.num_steps:
             raise ValueError(
@@ -36,13 +37,7 @@ class FineTunedChain:
             )
         # Step indices of the chain (0 = the noisiest step a^K -> a^{K-1}) that the fine-tuned copy runs.
         self.ft_indices = list(range(self.num_steps - k_ft, self.num_steps))
-        self.frozen = (
-            (frozen if frozen is not None else copy.deepcopy(policy.model)).requires_grad_(False).eval()
-        )
-
-    @property
-    def model(self):
-        return self.policy.model
+        self.frozen = (frozen if frozen is not None else copy.deepcopy(model)).requires_grad_(False).eval()
 
     @property
     def n_frozen_steps(self) -> int:
@@ -51,13 +46,13 @@ class FineTunedChain:
     @torch.no_grad()
     def sample(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K')."""
-        cond = self.policy.encode_observations(obs, self.model)
+        cond = self.model.encode(obs)
         if self.n_frozen_steps == 0:
-            out = self.policy.sample_chain(cond, net=self.model, log_prob_mask=self.log_prob_mask)
+            out = self.model.sample_chain(cond, log_prob_mask=self.log_prob_mask)
             return out.chain, out.log_probs
-        cfg = self.policy.config
-        frozen_cond = self.policy.encode_observations(obs, self.frozen)
-        frozen_timesteps = set(self.policy.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
+        cfg = self.model.config
+        frozen_cond = self.frozen.encode(obs)
+        frozen_timesteps = set(self.model.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
 
         def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
             if t in frozen_timesteps:
@@ -67,8 +62,8 @@ class FineTunedChain:
         out = diffusion.sample(
             eps,
             cond,
-            self.policy.schedule,
-            shape=(cfg.horizon, cfg.action_feature.shape[0]),
+            self.model.schedule,
+            shape=self.model.chunk_shape,
             num_steps=self.num_steps,
             eta=cfg.chain_eta,
             min_std=cfg.chain_min_std,
@@ -79,14 +74,13 @@ class FineTunedChain:
 
     def log_probs(self, obs: dict[str, Tensor], chain: Tensor) -> Tensor:
         """log pi_theta at the fine-tuned steps (B, K') under the current weights (with grad)."""
-        cond = self.policy.encode_observations(obs, self.model)
-        return self.policy.chain_log_probs(
-            cond, chain, net=self.model, step_indices=self.ft_indices, log_prob_mask=self.log_prob_mask
+        return self.model.chain_log_probs(
+            self.model.encode(obs), chain, step_indices=self.ft_indices, log_prob_mask=self.log_prob_mask
         )
 
     @property
     def log_prob_dims(self) -> int:
         """How many action dims each step's log-prob sums over (for the per-dimension mean ratio)."""
-        cfg = self.policy.config
-        rows = cfg.horizon if self.log_prob_mask is None else int(self.log_prob_mask.sum().item())
-        return rows * cfg.action_feature.shape[0]
+        horizon, action_dim = self.model.chunk_shape
+        rows = horizon if self.log_prob_mask is None else int(self.log_prob_mask.sum().item())
+        return rows * action_dim

@@ -1,10 +1,10 @@
 """The fine-tune objective (SODP.md §3): PPO's clipped surrogate at every fine-tuned denoising step, and the
 regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage.
 
-Small pure functions over tensors; the trainer composes them. The regularisers call the same functions as
-pre-training (`diffusion_loss`) and the sampler (`ddim_step_distribution`), so what is regularised is exactly
-what the policy samples from. Every term is a mean per action dimension (and per denoising step), so that
-lambda weighs them alike.
+Small pure functions over tensors; the trainer composes them. The regularisers call the same methods as
+pre-training (`SODPPlanner.loss`) and the sampler (`NoiseSchedule.step_distribution`), so what is
+regularised is exactly what the policy samples from. Every term is a mean per action dimension (and per
+denoising step), so that lambda weighs them alike.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from lerobot_sodp import diffusion
+from lerobot_sodp.modeling_sodp import SODPPlanner
 
 
 def denoising_clip_schedule(n_steps: int, clip_eps: float, clip_eps_base: float, rate: float) -> Tensor:
@@ -68,15 +68,14 @@ def ppo_loss(
     return loss, stats
 
 
-def bc_loss(policy, net, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
-    """L_BC: the pre-training loss L_pre (same function) on (observation window, a^0) pairs of the target
+def bc_loss(model: SODPPlanner, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
+    """L_BC: the pre-training loss L_pre (the same method) on (observation window, a^0) pairs of the target
     buffer."""
-    cond = policy.encode_observations(obs, net)
-    return diffusion.diffusion_loss(net.eps_batched, chunks, cond, policy.schedule).mean()
+    return model.loss(obs, chunks)
 
 
 def step_kl_to_reference(
-    policy, net, ref_net, obs: dict[str, Tensor], chain: Tensor, step_indices: list[int]
+    model: SODPPlanner, ref: SODPPlanner, obs: dict[str, Tensor], chain: Tensor, step_indices: list[int]
 ) -> Tensor:
     """Per-step Gaussian KL(pi_theta || pi_ref), a mean per action dimension over samples and fine-tuned steps
     (the scale of the PPO term and of L_BC, so lambda means the same for every regulariser).
@@ -84,21 +83,21 @@ def step_kl_to_reference(
     Both step distributions share the std (it depends on the schedule only), so
     KL = ||mu - mu_ref||^2 / (2 std^2), here divided by the H x A dims of the chunk.
     """
-    cfg, schedule = policy.config, policy.schedule
+    cfg, schedule = model.config, model.schedule
     pairs = schedule.step_pairs(cfg.num_inference_steps)
-    cond = policy.encode_observations(obs, net)
+    cond = model.encode(obs)
     with torch.no_grad():
-        ref_cond = policy.encode_observations(obs, ref_net)
+        ref_cond = ref.encode(obs)
     total = torch.zeros(chain.shape[0], device=chain.device)
     for i in step_indices:
         t, t_prev = pairs[i]
         x_t = chain[:, i]
-        mean, std = diffusion.ddim_step_distribution(
-            schedule, net.eps(x_t, t, cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
+        mean, std = schedule.step_distribution(
+            model.eps(x_t, t, cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
         )
         with torch.no_grad():
-            ref_mean, _ = diffusion.ddim_step_distribution(
-                schedule, ref_net.eps(x_t, t, ref_cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
+            ref_mean, _ = schedule.step_distribution(
+                ref.eps(x_t, t, ref_cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
             )
         total = total + (mean - ref_mean).pow(2).flatten(1).mean(dim=1) / (2.0 * std**2)
     return total.mean() / len(step_indices)

@@ -303,7 +303,7 @@ def collect(
     The groups are pipelined: group g's chunk t is sampled while the other groups' chunks are executing.
     Returns the episodes that ended in this rollout: [{"success", "return", "length"}].
     """
-    cfg = chain.policy.config
+    cfg = chain.model.config
     episodes: list[dict] = []
     for vec, sl in zip(envs.groups, envs.slices, strict=True):
         vec_reset_async(vec, seeds[sl])

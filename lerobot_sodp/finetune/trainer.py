@@ -99,7 +99,9 @@ class Finetuner:
             preprocessor_overrides={"device_processor": {"device": self.device.type}},
         )
         pcfg = self.policy.config
-        self.chain = FineTunedChain(self.policy, ft.ft_denoising_steps, log_prob_mask=self._log_prob_mask())
+        self.chain = FineTunedChain(
+            self.policy.model, ft.ft_denoising_steps, log_prob_mask=self._log_prob_mask()
+        )
         self.obs_keys = self.policy.observation_keys
         self.obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in self.obs_keys}
         self.chain_shape = (pcfg.num_inference_steps + 1, pcfg.horizon, pcfg.action_feature.shape[0])
@@ -325,14 +327,12 @@ class Finetuner:
                 return None
             t_obs, t_chunks = self.target.sample(ft.reg_batch_size or ft.minibatch_size)
             t_obs = {k: v.to(self.device) for k, v in t_obs.items()}
-            return obj.bc_loss(self.policy, model, t_obs, t_chunks.to(self.device))
+            return obj.bc_loss(model, t_obs, t_chunks.to(self.device))
         if ft.reg == "kl":
-            return obj.step_kl_to_reference(
-                self.policy, model, self.chain.frozen, obs, chains, self.chain.ft_indices
-            )
+            return obj.step_kl_to_reference(model, self.chain.frozen, obs, chains, self.chain.ft_indices)
         if ft.reg == "pretrain":
             p_obs, p_actions = next(self.pretrain_batches)
-            return obj.bc_loss(self.policy, model, p_obs, p_actions)
+            return obj.bc_loss(model, p_obs, p_actions)
         return None
 
     def _apply(self, planner_loss: torch.Tensor | None, critic_loss: torch.Tensor | None) -> dict | None:
