@@ -47,7 +47,7 @@ def bench_add_frame(buffer: Path, root: Path, episodes: int, length: int = 500) 
     """The same source through LeRobotDataset.create + add_frame + save_episode (LeRobot's recording path)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_sodp.data.formats import replay_features
+    from lerobot_sodp.data.sources.formats import replay_features
 
     start = time.perf_counter()
     data = np.load(buffer)

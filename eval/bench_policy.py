@@ -109,7 +109,7 @@ def ms_per_action(policy, n_actions: int) -> float:
 
 
 def write_bench_dataset(root: Path, n_episodes: int, length: int) -> None:
-    from lerobot_sodp.data.writer import Episode, write_dataset
+    from lerobot_sodp.data.writing.writer import Episode, write_dataset
 
     rng = np.random.default_rng(0)
     feats = {

@@ -6,8 +6,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from lerobot_sodp.data.collectors import collect_episodes, env_features, random_behavior
-from lerobot_sodp.data.writer import Episode, write_dataset
+from lerobot_sodp.data.collection.collectors import collect_episodes, env_features, random_behavior
+from lerobot_sodp.data.writing.writer import Episode, write_dataset
 
 
 class EndsAfter(gym.Env):

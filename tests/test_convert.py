@@ -10,7 +10,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from replay_data import write_flat, write_mtdiff
 
-from lerobot_sodp.data.select import parse_selection, select_episodes
+from lerobot_sodp.data.sources.select import parse_selection, select_episodes
 from lerobot_sodp.scripts import convert as convert_script
 
 CLI = str(Path(sys.executable).with_name("lerobot-sodp-convert"))

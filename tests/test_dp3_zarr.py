@@ -9,7 +9,7 @@ from helpers import run_cli
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.constants import ACTION, NEXT_DONE, OBS_POINTCLOUD, OBS_STATE
-from lerobot_sodp.data.validate import SourceError
+from lerobot_sodp.data.sources.validate import SourceError
 from lerobot_sodp.scripts.convert import ConvertConfig, convert
 
 LENGTHS = (5, 3, 4)
@@ -171,7 +171,7 @@ def test_not_a_store_is_refused(tmp_path):
 def test_adroit_sac_records_point_clouds_for_a_first_30_percent_split(tmp_path):
     """SAC acts on the flat state; its zarr converts, and `first:0.3` keeps the earliest episodes."""
     from lerobot_sodp.constants import NEXT_REWARD, NEXT_SUCCESS
-    from lerobot_sodp.data.adroit_sac import train_sac_pointcloud
+    from lerobot_sodp.data.collection.adroit_sac import train_sac_pointcloud
     from lerobot_sodp.envs.adroit_config import AdroitEnvConfig
 
     env = AdroitEnvConfig(task="pen", episode_length=10, n_points=32).make_single_env()

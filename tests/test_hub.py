@@ -11,7 +11,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from replay_data import write_flat
 
-from lerobot_sodp.data.hub import required_files, upload_file_list
+from lerobot_sodp.data.writing.hub import required_files, upload_file_list
 from lerobot_sodp.scripts.convert import ConvertConfig, convert
 
 
@@ -68,7 +68,7 @@ def test_hub_id_resolves_from_offline_cache(tmp_path):
     (repo_dir / "refs/v3.0").write_text(commit)
     (repo_dir / "refs/main").write_text(commit)
     code = (
-        "import json; from lerobot_sodp.data.hub import pull_dataset;"
+        "import json; from lerobot_sodp.data.writing.hub import pull_dataset;"
         "from lerobot.datasets.lerobot_dataset import LeRobotDataset;"
         "p = pull_dataset('user/sodp_test'); ds = LeRobotDataset('user/sodp_test', root=p);"
         "print(json.dumps({'path': str(p), 'frames': ds.num_frames, 'tasks': sorted(ds.meta.tasks.index),"

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_sodp.data.writer import PROVENANCE_PATH, Episode, write_dataset
+from lerobot_sodp.data.writing.writer import PROVENANCE_PATH, Episode, write_dataset
 
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (39,), "names": None},
@@ -141,8 +141,8 @@ def test_splits_data_files_at_the_size_limit(tmp_path, monkeypatch):
 def test_fast_stats_equal_lerobot_compute_episode_stats():
     from lerobot.datasets.compute_stats import compute_episode_stats
 
-    from lerobot_sodp.data.fast_stats import episode_stats
-    from lerobot_sodp.data.writer import full_features
+    from lerobot_sodp.data.writing.fast_stats import episode_stats
+    from lerobot_sodp.data.writing.writer import full_features
 
     feats = full_features({**FEATURES, "const": {"dtype": "float32", "shape": (2,), "names": None}})
     rng = np.random.default_rng(1)

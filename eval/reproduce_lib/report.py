@@ -129,7 +129,7 @@ def eval_curve(rows: list[dict]) -> list[tuple[float, float]]:
 
 def buffer_stats(path: Path, select: str) -> dict | None:
     """Episodes, transitions and episode success share of one SAC buffer under a --select."""
-    from lerobot_sodp.data.select import select_episodes
+    from lerobot_sodp.data.sources.select import select_episodes
 
     if not path.exists():
         return None

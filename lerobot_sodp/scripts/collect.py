@@ -23,7 +23,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
-from lerobot_sodp.data.output import DatasetOutputConfig
+from lerobot_sodp.data.writing.output import DatasetOutputConfig
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
 logger = logging.getLogger("lerobot_sodp.collect")
@@ -104,9 +104,9 @@ def collect_sac(cfg: CollectConfig) -> list[Path]:
     """Train SAC per task; return the written buffers (<task>.npz; Adroit: <task>.zarr with point clouds)."""
     if cfg.env.type == "adroit":
         # state SAC acts; the point clouds are recorded too, in DP3's zarr layout
-        from lerobot_sodp.data.adroit_sac import train_sac_pointcloud as train_sac
+        from lerobot_sodp.data.collection.adroit_sac import train_sac_pointcloud as train_sac
     else:
-        from lerobot_sodp.data.collectors import train_sac
+        from lerobot_sodp.data.collection.collectors import train_sac
 
     out = []
     for i, task in enumerate(cfg.env.task_names()):
@@ -131,20 +131,20 @@ def collect_sac(cfg: CollectConfig) -> list[Path]:
 
 
 def _behavior_factory(cfg: CollectConfig):
-    from lerobot_sodp.data import collectors
+    from lerobot_sodp.data.collection import collectors
 
     if cfg.behavior == "random":
         return lambda task, seed: collectors.random_behavior(seed)
     if cfg.behavior == "scripted":
         return lambda task, seed: collectors.scripted_behavior(task, cfg.noise, cfg.random_action_prob, seed)
-    from lerobot_sodp.data.policy_behavior import policy_behavior
+    from lerobot_sodp.data.collection.policy_behavior import policy_behavior
 
     return policy_behavior(cfg.policy, cfg.env, cfg.device)
 
 
 def collect_dataset(cfg: CollectConfig) -> Path:
     """Roll out the behaviour and write a LeRobotDataset; return its root."""
-    from lerobot_sodp.data.collectors import collect_episodes, env_features
+    from lerobot_sodp.data.collection.collectors import collect_episodes, env_features
 
     cfg.refuse_existing_root()  # before the slow rollouts
     tasks = cfg.env.task_names()

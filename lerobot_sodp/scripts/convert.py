@@ -20,11 +20,11 @@ from pathlib import Path
 
 import draccus
 
-from lerobot_sodp.data.formats import READERS, Source, get_reader
-from lerobot_sodp.data.output import DatasetOutputConfig
-from lerobot_sodp.data.select import parse_selection, select_episodes
-from lerobot_sodp.data.validate import SourceError
-from lerobot_sodp.data.writer import Episode
+from lerobot_sodp.data.sources.formats import READERS, Source, get_reader
+from lerobot_sodp.data.sources.select import parse_selection, select_episodes
+from lerobot_sodp.data.sources.validate import SourceError
+from lerobot_sodp.data.writing.output import DatasetOutputConfig
+from lerobot_sodp.data.writing.writer import Episode
 
 logger = logging.getLogger("lerobot_sodp.convert")
 
@@ -32,7 +32,7 @@ logger = logging.getLogger("lerobot_sodp.convert")
 @dataclass
 class ConvertConfig(DatasetOutputConfig):
     # Source layout: mtdiff (DIR/<task>/<i>.npz), flat (<task>.npz buffers), sb3 (SB3 replay-buffer pickle),
-    # dp3_zarr (DP3 point-cloud zarr). New formats register in lerobot_sodp/data/formats.py.
+    # dp3_zarr (DP3 point-cloud zarr). New formats register in lerobot_sodp/data/sources/formats.py.
     format: str = "mtdiff"
     # Input folder or file (mtdiff: DIR; flat: a <task>.npz or a folder of them; sb3: the .pkl;
     # dp3_zarr: the .zarr).

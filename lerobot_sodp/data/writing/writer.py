@@ -5,8 +5,8 @@ per episode and rewrites `info.json`/`stats.json` after each episode: about 1.5k
 buffers hold tens of millions of transitions, so this module writes the same v3 files directly with
 pyarrow (data parquet, `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`, `meta/episodes/`),
 using LeRobot's schemas and `aggregate_stats` and per-episode stats equal to its `compute_episode_stats`
-(`fast_stats`), so that
-`LeRobotDataset(repo_id, root=...)` reads it exactly as it reads a dataset written frame by frame.
+(`fast_stats`), so that `LeRobotDataset(repo_id, root=...)` reads it exactly as it reads a dataset written
+frame by frame.
 
 Everything is written to a temporary sibling folder that is moved into place only on success.
 """
@@ -40,7 +40,7 @@ from lerobot.utils.feature_utils import _validate_feature_names
 from lerobot.utils.utils import flatten_dict
 from tqdm import tqdm
 
-from lerobot_sodp.data.fast_stats import episode_stats
+from lerobot_sodp.data.writing.fast_stats import episode_stats
 
 logger = logging.getLogger(__name__)
 
@@ -210,7 +210,7 @@ def describe(provenance: dict | None) -> str:
     """Markdown paragraph for the dataset card, listing the provenance keys."""
     if not provenance:
         return ""
-    lines = ["Written by `lerobot-sodp` (lerobot_sodp.data.writer). Provenance:", ""]
+    lines = ["Written by `lerobot-sodp` (lerobot_sodp.data.writing.writer). Provenance:", ""]
     lines += [f"- **{k}**: `{json.dumps(v, default=str)}`" for k, v in provenance.items()]
     return "\n".join(lines)
 

@@ -21,8 +21,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from lerobot_sodp.data.collectors import train_sac
-from lerobot_sodp.data.flat_npz import episode_ends
+from lerobot_sodp.data.collection.collectors import train_sac
+from lerobot_sodp.data.sources.flat_npz import episode_ends
 
 
 class PointCloudRecorder(gym.Wrapper):

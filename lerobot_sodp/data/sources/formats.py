@@ -8,8 +8,8 @@ Reader contract::
 
     def read_xxx(cfg: ConvertConfig) -> Source
 
-It raises `lerobot_sodp.data.validate.SourceError` (naming file, key, expected vs actual) on bad input,
-may use `cfg.input`, `cfg.tasks`, `cfg.task`, `cfg.obs_dim`, `cfg.action_dim`, `cfg.point_dim`,
+It raises `lerobot_sodp.data.sources.validate.SourceError` (naming file, key, expected vs actual) on bad
+input, may use `cfg.input`, `cfg.tasks`, `cfg.task`, `cfg.obs_dim`, `cfg.action_dim`, `cfg.point_dim`,
 `cfg.trust_pickle` and `cfg.fps`, and must not write anything.
 
 Entries are "module:function" strings imported on first use, so registering a format costs nothing at
@@ -27,10 +27,10 @@ import numpy as np
 from lerobot_sodp.constants import ACTION, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
 
 READERS: dict[str, str] = {
-    "mtdiff": "lerobot_sodp.data.mtdiff:read_mtdiff",
-    "flat": "lerobot_sodp.data.flat_npz:read_flat",
-    "sb3": "lerobot_sodp.data.sb3_buffer:read_sb3",
-    "dp3_zarr": "lerobot_sodp.data.dp3_zarr:read_dp3_zarr",
+    "mtdiff": "lerobot_sodp.data.sources.mtdiff:read_mtdiff",
+    "flat": "lerobot_sodp.data.sources.flat_npz:read_flat",
+    "sb3": "lerobot_sodp.data.sources.sb3_buffer:read_sb3",
+    "dp3_zarr": "lerobot_sodp.data.sources.dp3_zarr:read_dp3_zarr",
 }
 
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, OBS_STATE
-from lerobot_sodp.data.flat_npz import episode_ends
-from lerobot_sodp.data.formats import Source, SourceTask, replay_features
-from lerobot_sodp.data.validate import SourceError, check_array, check_flags
+from lerobot_sodp.data.sources.flat_npz import episode_ends
+from lerobot_sodp.data.sources.formats import Source, SourceTask, replay_features
+from lerobot_sodp.data.sources.validate import SourceError, check_array, check_flags
 
 
 def load_sb3_buffer(path: Path):

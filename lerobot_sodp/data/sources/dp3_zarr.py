@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_sodp.constants import ACTION, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_POINTCLOUD, OBS_STATE
-from lerobot_sodp.data.formats import Source, SourceTask
-from lerobot_sodp.data.validate import SourceError, check_array, check_flags
+from lerobot_sodp.data.sources.formats import Source, SourceTask
+from lerobot_sodp.data.sources.validate import SourceError, check_array, check_flags
 from lerobot_sodp.envs.adroit_config import ADROIT_ACTION_DIMS, ADROIT_FPS
 
 REQUIRED = ("data/point_cloud", "data/state", "data/action", "meta/episode_ends")

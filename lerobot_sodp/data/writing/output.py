@@ -4,7 +4,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_sodp.data.writer import Episode, describe, write_dataset
+from lerobot_sodp.data.writing.writer import Episode, describe, write_dataset
 
 
 @dataclass
@@ -51,7 +51,7 @@ class DatasetOutputConfig:
             **writer_kwargs,
         )
         if self.push_to_hub:
-            from lerobot_sodp.data.hub import push_dataset
+            from lerobot_sodp.data.writing.hub import push_dataset
 
             push_dataset(self.repo_id, root, private=self.private, description=describe(provenance))
         return root

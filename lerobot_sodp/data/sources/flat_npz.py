@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
-from lerobot_sodp.data.formats import Source, SourceTask, replay_features
-from lerobot_sodp.data.npz_header import npz_headers
-from lerobot_sodp.data.validate import SourceError, check_array, check_flags, check_lengths, load_npz
+from lerobot_sodp.data.sources.formats import Source, SourceTask, replay_features
+from lerobot_sodp.data.sources.npz_header import npz_headers
+from lerobot_sodp.data.sources.validate import SourceError, check_array, check_flags, check_lengths, load_npz
 
 logger = logging.getLogger(__name__)
 

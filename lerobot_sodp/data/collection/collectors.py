@@ -28,7 +28,7 @@ from lerobot_sodp.constants import (
     OBS_POINTCLOUD,
     OBS_STATE,
 )
-from lerobot_sodp.data.writer import MIN_EPISODE_FRAMES, Episode
+from lerobot_sodp.data.writing.writer import MIN_EPISODE_FRAMES, Episode
 
 logger = logging.getLogger(__name__)
 

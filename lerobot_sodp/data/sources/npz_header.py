@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_sodp.data.validate import SourceError
+from lerobot_sodp.data.sources.validate import SourceError
 
 
 def npz_headers(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
