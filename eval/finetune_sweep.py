@@ -27,8 +27,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from reproduce_lib.report import compare, fmt_cell, md_table, mean_std  # noqa: E402
+from reproduce_lib.render import fmt_cell, md_table  # noqa: E402
 from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
+from reproduce_lib.verdicts import compare, mean_std  # noqa: E402
 
 from lerobot_sodp.finetune.metrics import read_metrics  # noqa: E402
 

@@ -11,7 +11,7 @@ One command, six stages, each a subprocess of a real CLI:
    and SAC from scratch with the same env-step budget;
 5. `lerobot-eval` of every checkpoint (the SAC models through `eval/reproduce_lib/sac_eval.py`);
 6. `eval/results/<preset>/report.md` with the tables, the learning curves and whether the paper's orderings
-   hold, plus `results.json` and each run's `metrics.csv` under `metrics/`.
+   hold, plus `results.json` (everything the report shows) and each run's `metrics.csv` under `metrics/`.
 
 Steps run as their inputs are ready, at most the preset's `parallel` cores at once (one per fine-tune, SAC or
 evaluation run; lerobot-train takes `train_slots`). Each step's folder `work/steps/<name>/` gets `done.json`
@@ -34,8 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from reproduce_lib.plan import TABLES, Plan, build_plan  # noqa: E402
 from reproduce_lib.presets import PRESETS, Preset  # noqa: E402
-from reproduce_lib.report import Verdict, compare, ordering_verdicts, write_report  # noqa: E402
+from reproduce_lib.report import rewrite_report, write_report  # noqa: E402
+from reproduce_lib.results import RESULTS, read_results  # noqa: E402
 from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
+from reproduce_lib.verdicts import Verdict, compare, ordering_verdicts  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 __all__ = [
@@ -51,6 +53,7 @@ __all__ = [
     "main",
     "ordering_verdicts",
     "read_done",
+    "rewrite_report",
     "run_steps",
     "step_dir",
     "write_report",
@@ -91,7 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--results_dir", type=Path, help="default: eval/results/<preset>")
     ap.add_argument("--parallel", type=int, help="cores to use at once (default: the preset's)")
-    ap.add_argument("--report_only", action="store_true", help="rewrite the report from the finished steps")
+    ap.add_argument(
+        "--report_only",
+        action="store_true",
+        help="rewrite the report from the finished steps (from results.json when the work folder has none)",
+    )
     args = ap.parse_args(argv)
     preset = PRESETS[args.preset]
     tables = parse_tables(args.tables)
@@ -108,6 +115,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     start = time.time()
     last_run = work / "last_run.json"  # the wall time of the last full invocation, for --report_only
+    saved = results / RESULTS
+    if args.report_only and saved.exists() and not any(read_done(work, s.name) for s in steps):
+        # the work folder is git-ignored (a fresh clone has none): results.json holds the whole report
+        try:
+            kept = read_results(results)
+        except ValueError as e:
+            raise SystemExit(f"reproduce.py: {e}") from None
+        if kept["preset"] != preset.name:
+            raise SystemExit(f"reproduce.py: {saved} is of preset {kept['preset']}, not {preset.name}")
+        print(f"no finished steps in {work}: re-rendering from {saved}")
+        return _finish(rewrite_report(results), kept["status"], start)
     if args.report_only:
         status = {s.name: ("cached" if read_done(work, s.name) else "missing") for s in steps}
         elapsed = json.loads(last_run.read_text())["elapsed_s"] if last_run.exists() else 0.0
@@ -117,7 +135,11 @@ def main(argv: list[str] | None = None) -> int:
         status = run_steps(steps, work, slots, cwd=REPO_ROOT)
         elapsed = time.time() - start
         last_run.write_text(json.dumps({"elapsed_s": round(elapsed, 1), "tables": list(tables)}) + "\n")
-    report = write_report(plan, results, status, elapsed)
+    return _finish(write_report(plan, results, status, elapsed), status, start)
+
+
+def _finish(report: Path, status: dict[str, str], start: float) -> int:
+    """Print the report and which steps did not finish; the exit code says whether all did."""
     bad = sorted(n for n, s in status.items() if s in ("failed", "skipped", "missing"))
     print(f"\nreport: {report} ({(time.time() - start) / 60:.1f} min)")
     if bad:

@@ -334,6 +334,39 @@ def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
     assert "**SODP (bc) > BC-only: not measured**" in text
 
 
+def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
+    """results.json holds everything report.md shows: with the work folder, the report and the curves gone,
+    the renderer and `--report_only` rebuild the same text (and the curves) from it."""
+    import dataclasses
+    import shutil
+
+    import numpy as np
+    from reproduce_lib.render import render_report
+
+    p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "pretrain", "bc_only"))
+    plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
+    _fabricate_outputs(rp, plan, np.random.default_rng(2), no_op=("ft_reach-v3_multi_bc_only_seed0",))
+    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = rp.write_report(plan, tmp_path, status, elapsed_s=34.5).read_text()
+    assert "no-op (1 of 1 seeds: no success to imitate)" in text and "## Adroit with point clouds" in text
+    pngs = sorted(png.name for png in tmp_path.glob("learning_curve_*.png"))
+    assert pngs
+    shutil.rmtree(plan.work)
+    for name in (*pngs, "report.md"):
+        (tmp_path / name).unlink()
+
+    assert render_report(rp.read_results(tmp_path)) == text
+    assert rp.main(["--preset=smoke", "--report_only", f"--results_dir={tmp_path}"]) == 0
+    assert "re-rendering from" in capsys.readouterr().out
+    assert (tmp_path / "report.md").read_text() == text
+    assert sorted(png.name for png in tmp_path.glob("learning_curve_*.png")) == pngs
+
+    # a results.json from before it held the whole report is refused, not half rendered
+    (tmp_path / "results.json").write_text(json.dumps({"preset": "smoke", "main": {}}))
+    with pytest.raises(SystemExit, match="does not hold the whole report"):
+        rp.main(["--preset=smoke", "--report_only", f"--results_dir={tmp_path}"])
+
+
 def test_core_budget_and_no_back_filling(rp, tmp_path):
     """A ready two-core step waits for a free pair of cores, and later one-core steps do not jump ahead."""
     times = tmp_path / "times"

@@ -1,0 +1,68 @@
+"""The files beside report.md: learning-curve PNGs (drawn from results.json's curve data, so a re-render
+draws them again) and a copy of each fine-tune run's metrics.csv (from the work folder, so only when
+collecting)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from reproduce_lib.plan import Plan
+from reproduce_lib.render import figure_tasks
+
+
+def plot_curves(results: dict, out_dir: Path) -> list[Path]:
+    """One PNG per fine-tune task: deterministic eval success vs env steps, mean over seeds, per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = SimpleNamespace(**results["settings"])
+    main = results["main"]
+    paths = []
+    for task in figure_tasks(results):
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        for variant, curves in results["curves"][task].items():
+            curves = [c for c in curves if c]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            xs = np.mean([[x for x, _ in c[:n]] for c in curves], axis=0)
+            ys = np.array([[y for _, y in c[:n]] for c in curves])
+            start = main["pretrained_multi"].get(task)
+            if start:
+                xs, ys = np.concatenate(([0.0], xs)), np.concatenate((np.full((len(ys), 1), start[0]), ys), 1)
+            line = ax.plot(xs, ys.mean(0), "o-", label=f"{variant} ({len(curves)} seed(s))")[0]
+            if len(curves) > 1:
+                ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+        sac = main["sac"].get(task)
+        if sac:
+            ax.plot([p.ft_env_steps], [np.mean(sac)], "k*", markersize=12, label="SAC from scratch (final)")
+        single = main["pretrained_single"].get(task)
+        if single:
+            ax.plot([0], single, "s", color="gray", label="pre-trained single-task")
+        ax.set_xlabel("fine-tune environment steps (target-buffer seeding not counted)")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+        ax.set_title(f"{task}: {p.name} preset, deterministic DDIM evaluation")
+        fig.tight_layout()
+        path = Path(out_dir) / f"learning_curve_{task}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def copy_metrics(plan: Plan, names: list[str], out_dir: Path) -> list[Path]:
+    """metrics/<step>.csv for each named fine-tune step (`results.metrics_to_copy`)."""
+    copied = []
+    for name in names:
+        metrics_dir = Path(out_dir) / "metrics"
+        metrics_dir.mkdir(exist_ok=True)
+        copied.append(Path(shutil.copyfile(plan.out(name) / "metrics.csv", metrics_dir / f"{name}.csv")))
+    return copied

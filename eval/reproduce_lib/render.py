@@ -1,0 +1,353 @@
+"""Rendering: a results.json dict -> the text of report.md, reading nothing else.
+
+Pure, so a report can be rebuilt from results.json alone (and tested on it); the numbers are formatted here
+and nowhere else: the dict keeps them raw (seconds, per-seed percentages), the verdicts' texts as judged.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+from reproduce_lib.verdicts import Numbers, mean_std
+
+NAMES = {
+    "pretrained_multi": "pre-trained, multi-task (no fine-tuning)",
+    "pretrained_single": "pre-trained, single-task (no fine-tuning)",
+    "bc": "SODP: PPO + BC on own successes (`reg=bc`)",
+    "none": "PPO only (`reg=none`)",
+    "kl": "PPO + KL to pre-trained (`reg=kl`)",
+    "pretrain": "PPO + pre-training loss (`reg=pretrain`)",
+    "bc_only": "BC only, no PPO (`objective=bc_only`)",
+    "single_bc": "SODP from the single-task planner (`reg=bc`)",
+    "sac": "SAC from scratch, same env-step budget",
+}
+
+
+# ---------------------------------------------------------------- markdown pieces
+def fmt_cell(values: list[float] | None) -> str:
+    if not values:
+        return "-"
+    m, s = mean_std(values)
+    return f"{m:.1f}" if s is None else f"{m:.1f} ± {s:.1f}"
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _mean_over_tasks(numbers: Numbers, tasks) -> str:
+    means = [mean_std(numbers[t])[0] for t in tasks if numbers.get(t)]
+    return f"{np.mean(means):.1f}" if len(means) == len(tasks) and means else "-"
+
+
+def _minutes(wall_s: float | None) -> str:
+    """Wall minutes of a run, "-" when there is no (or a zero) wall time."""
+    return f"{wall_s / 60:.1f}" if wall_s else "-"
+
+
+def _percent(value: float | None) -> str:
+    return f"{value:.1f}" if value is not None else "-"
+
+
+def figure_tasks(results: dict) -> list[str]:
+    """Fine-tune tasks that get a learning-curve PNG: some finished run has an eval curve, or SAC a number."""
+    main = results["main"]
+    return [
+        task
+        for task, by_variant in results["curves"].items()
+        if any(c for curves in by_variant.values() for c in curves) or main["sac"].get(task)
+    ]
+
+
+# ---------------------------------------------------------------- sections
+def _header(r: dict, p: SimpleNamespace) -> list[str]:
+    seeds_txt = ", ".join(map(str, p.seeds))
+    lines = [
+        f"# SODP reproduction: `{p.name}` preset",
+        "",
+        f"Generated {r['generated']} by "
+        f"`python eval/reproduce.py --preset={p.name} --tables={','.join(r['tables'])}`.",
+        "",
+        f"- Machine: {r['machine']}",
+        f"- Wall time of the last invocation: {r['elapsed_s'] / 60:.1f} min; sum of all step wall times "
+        f"(cached steps included): {sum(w or 0 for w in r['wall_s'].values()) / 60:.1f} min",
+        f"- Data: SAC (stable-baselines3) for {p.sac_steps:,} env steps per task on "
+        f"{', '.join(p.pretrain_tasks)}; pre-training on the first 50% of each buffer (sub-optimal, "
+        "no reward, no task id).",
+        f"- Pre-training: `lerobot-train --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
+        f"multi-task, {p.single_task_steps:,} steps single-task, batch {p.batch_size}.",
+        f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
+        f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; SAC from scratch gets the same "
+        f"{p.ft_env_steps:,} env steps, seeds {', '.join(map(str, p.baseline_seeds))}"
+        + (
+            f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
+            if p.ft_env_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
+            else "."
+        ),
+        f"- Success: `lerobot-eval` (deterministic DDIM), {p.eval_episodes} episodes per checkpoint and "
+        f"task, seeds from {p.eval_seed}; SAC: its mean action, same episode count and seeds. Cells: mean ± "
+        "sample std over seeds, in %.",
+        "",
+    ]
+    failed = [n for n, s in r["status"].items() if s in ("failed", "skipped")]
+    if failed:
+        lines += [
+            f"**Incomplete**: {len(failed)} step(s) failed or were skipped: {', '.join(failed[:20])}.",
+            "",
+        ]
+    return lines
+
+
+def _data(r: dict, p: SimpleNamespace) -> list[str]:
+    rows = []
+    for t, stats in r["data"].items():
+        if stats is None:
+            rows.append([t, "-", "-", "-"])
+            continue
+        rows.append(
+            [t]
+            + [
+                f"{d['episodes']} ep, {d['transitions']:,} tr, {d['success_share']:.0f}% succ"
+                for d in (stats[s] for s in ("all", p.main_select, p.near_optimal))
+            ]
+        )
+    return [
+        "## Data",
+        "",
+        "Episodes, transitions and share of episodes reaching success in each SAC replay buffer:",
+        "",
+        md_table(["task", "whole buffer", "first 50% (pre-training)", "last 50% (near-optimal)"], rows),
+        "",
+    ]
+
+
+def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
+    tasks = list(p.finetune_tasks)
+    rows = []
+    for key in r["main_methods"]:
+        nums = r["main"].get(key, {})
+        no_op = r["no_op"].get(key, {})
+        cells = []
+        for t in tasks:
+            cell = fmt_cell(nums.get(t))
+            if no_op.get(t):
+                seeds = f"{no_op[t]} of {len(p.seeds)} seeds"
+                cell = (
+                    f"no-op ({seeds}: no success to imitate)"
+                    if key == "bc_only" and cell == "-"
+                    else f"{cell} (BC no-op in {seeds})"
+                )
+            cells.append(cell)
+        rows.append([NAMES[key], *cells, _mean_over_tasks(nums, tasks)])
+    lines = [
+        "## Main table: success (%) on the fine-tune tasks",
+        "",
+        md_table(["method", *tasks, "mean"], rows),
+        "",
+    ]
+    if any(r["no_op"].values()):
+        lines += [
+            "A no-op regulariser made 0 updates: the target buffer stayed empty (no pre-trained rollout, "
+            "seeding episode or fine-tune episode succeeded), so BC-only trained nothing and its cell is no "
+            "number; the verdicts leave those tasks out.",
+            "",
+        ]
+    return lines
+
+
+def _costs(r: dict, p: SimpleNamespace) -> list[str]:
+    costs = r["costs"]
+    rows = [
+        [f"pre-training `{c['planner']}`", f"{c['gradient_steps']:,} gradient steps", "-",
+         _minutes(c["wall_s"])]
+        for c in costs["pretrain"]
+    ]  # fmt: skip
+    for c in costs["finetune"]:
+        if c["env_steps"] is None:
+            rows.append([NAMES[c["method"]], "-", "-", "-"])
+        else:
+            rows.append([NAMES[c["method"]], f"{c['env_steps']:,.0f}", f"{c['seed_env_steps']:,.0f}",
+                         f"{c['wall_s'] / 60:.1f}"])  # fmt: skip
+    rows.append([NAMES["sac"], f"{costs['sac']['env_steps']:,}", "-", _minutes(costs["sac"]["wall_s"])])
+    return [
+        "## Cost per run",
+        "",
+        md_table(
+            ["run", "env steps (fine-tune)", "env steps (target-buffer seeding)", "wall min per run"], rows
+        ),
+        "",
+        f"Up to {p.parallel} fine-tune, SAC or evaluation runs ran side by side (one core each); "
+        "lerobot-train "
+        f"took {p.train_slots} cores. Wall times are per run, so they include that sharing.",
+        "",
+    ]
+
+
+def _orderings(r: dict) -> list[str]:
+    verdicts = r["verdicts"]
+    lines = ["## Does the paper's ordering hold here?", ""]
+    lines += [f"- {v['text']}" for v in verdicts]
+    measured = [v for v in verdicts if v["holds"] is not None]
+    agree = [v["claim"] for v in measured if v["holds"]]
+    disagree = [v["claim"] for v in measured if not v["holds"]]
+    noisy = [v["claim"] for v in measured if v["within_noise"]]
+    lines += [
+        "",
+        f"In short: {len(agree)} of {len(measured)} measured orderings agree with the paper"
+        + (f" ({'; '.join(agree)})" if agree else "")
+        + (f"; these do not: {'; '.join(disagree)}" if disagree else "")
+        + "."
+        + (f" Within noise at this scale: {'; '.join(noisy)}." if noisy else ""),
+        "",
+        "Multi- vs single-task is compared twice on the fine-tune tasks: between the pre-trained planners, "
+        "and after SODP fine-tuning of each (same budget and seeds); the transfer table, when run, compares "
+        "them after fine-tuning on unseen tasks.",
+        "",
+    ]
+    return lines
+
+
+def _forgetting(data: dict, p: SimpleNamespace) -> list[str]:
+    header = ["fine-tuned on", "other tasks, pre-trained", *(f"other tasks after `{v}`" for v in p.variants)]
+    rows = []
+    for task, runs in data.items():
+        others = [t for t in p.pretrain_tasks if t != task]
+        before = runs["pretrained"]
+        row = [task, f"{np.mean(before):.1f}" if len(before) == len(others) and before else "-"]
+        rows.append(row + [fmt_cell(runs[variant]) for variant in p.variants])
+    return [
+        "## Forgetting: success (%) on the other pre-training tasks",
+        "",
+        "Mean success over the pre-training tasks a model was *not* fine-tuned on, before (the multi-task "
+        "planner) and after fine-tuning on the row's task (mean ± std over seeds).",
+        "",
+        md_table(header, rows),
+        "",
+    ]
+
+
+def _quality(data: dict, p: SimpleNamespace) -> list[str]:
+    tasks = list(p.finetune_tasks)
+    rows = []
+    for sel, d in data.items():
+        stats = d["buffers"]
+        share = (
+            f"{sum(s['transitions'] for s in stats):,} tr, "
+            f"{np.mean([s['success_share'] for s in stats]):.0f}% succ"
+            if all(stats)
+            else "-"
+        )
+        pre, ft = d["pretrained"], d["finetuned_bc"]
+        rows.append(
+            [f"`{sel}`" + (" (near-optimal)" if sel == p.near_optimal else ""), share]
+            + [_percent(pre[t]) for t in tasks]
+            + [fmt_cell(ft.get(t)) for t in tasks]
+        )
+    header = (
+        ["data", "size, episode success"] + [f"{t} pre-trained" for t in tasks] + [f"{t} SODP" for t in tasks]
+    )
+    return ["## Data quality: which part of the SAC buffers the planner is pre-trained on", "",
+            md_table(header, rows), ""]  # fmt: skip
+
+
+def _lambda(data: dict, p: SimpleNamespace) -> list[str]:
+    rows = [[lam, fmt_cell(vals)] for lam, vals in data["success"].items()]
+    return [
+        f"## Lambda (BC weight) sensitivity on {data['task']}",
+        "",
+        md_table(["lambda", "success (%)"], rows),
+        "",
+    ]
+
+
+def _transfer(data: dict, p: SimpleNamespace) -> list[str]:
+    tasks = list(p.transfer_tasks)
+    rows = []
+    for label in ("multi", f"single-{p.finetune_tasks[0]}"):
+        zero, ft = data[label]["zero_shot"], data[label]["finetuned_bc"]
+        name = "multi-task planner" if label == "multi" else f"single-task planner ({p.finetune_tasks[0]})"
+        rows.append([f"{name}, zero-shot"] + [_percent(zero[t]) for t in tasks])
+        rows.append([f"{name} + SODP fine-tune"] + [fmt_cell(ft.get(t)) for t in tasks])
+    return [
+        "## Transfer to tasks outside the pre-training data",
+        "",
+        md_table(["planner"] + tasks, rows),
+        "",
+        f"- {data['verdict']['text']}",
+        "",
+    ]
+
+
+def _adroit(data: dict, p: SimpleNamespace) -> list[str]:
+    tasks = list(p.adroit_tasks)
+    pre, ft = data["pretrained"], data["finetuned_bc"]
+    rows = [
+        [name] + [fmt_cell(nums.get(t)) for t in tasks] + [_mean_over_tasks(nums, tasks)]
+        for name, nums in (("pre-trained point-cloud planner", pre), ("SODP fine-tuned (`reg=bc`)", ft))
+    ]
+    return [
+        "## Adroit with point clouds: SODP vs the pre-trained planner",
+        "",
+        f"Per task: SAC for {p.adroit_sac_steps:,} steps recording point clouds, the first 30% of its "
+        f"buffer (`{p.adroit_select}`) as pre-training data, {p.adroit_pretrain_steps:,} lerobot-train steps "
+        f"of `{p.adroit_config}`, then {p.adroit_ft_env_steps:,} fine-tune env steps per seed.",
+        "",
+        md_table(["method"] + tasks + ["mean"], rows),
+        "",
+        f"- {data['verdict']['text']}",
+        "",
+    ]
+
+
+# in the report's order
+EXTRA_SECTIONS = {
+    "forgetting": _forgetting,
+    "quality": _quality,
+    "lambda": _lambda,
+    "transfer": _transfer,
+    "adroit": _adroit,
+}
+
+
+def _curves_and_steps(r: dict, p: SimpleNamespace) -> list[str]:
+    lines = ["## Learning curves", ""]
+    lines += [f"![learning_curve_{t}](learning_curve_{t}.png)" for t in figure_tasks(r)] or [
+        "(no finished fine-tune runs)"
+    ]
+    stages = [
+        [s["kind"], str(s["steps"]), str(s["finished"]), f"{s['wall_s'] / 60:.1f}"] for s in r["stages"]
+    ]
+    lines += [
+        "",
+        "Each point is the fine-tuner's deterministic evaluation "
+        f"({p.ft_eval_episodes} episodes every {p.ft_eval_freq} iterations), mean over seeds "
+        "(band: min-max); the point at 0 is the pre-trained planner's lerobot-eval success, the star SAC's "
+        "final success.",
+        "",
+        f"Per-run metrics (one row per iteration): `metrics/` ({len(r['metrics_csv'])} CSV files, named by "
+        "step).",
+        "",
+        "## Steps",
+        "",
+        md_table(["stage", "steps", "finished", "sum of wall min"], stages),
+        "",
+        f"Work files (datasets, checkpoints, logs): `{r['work']}` (git-ignored); each step's command "
+        "is in `steps/<name>/cmd.txt`, its log in `log.txt`.",
+        "",
+    ]
+    return lines
+
+
+def render_report(results: dict) -> str:
+    """report.md's text from a results.json dict (`results.collect_results`)."""
+    p = SimpleNamespace(**results["settings"])
+    lines = _header(results, p) + _data(results, p) + _main_table(results, p) + _costs(results, p)
+    lines += _orderings(results)
+    for name, section in EXTRA_SECTIONS.items():
+        if name in results["extra"]:
+            lines += section(results["extra"][name], p)
+    lines += _curves_and_steps(results, p)
+    return "\n".join(lines)
