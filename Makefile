@@ -11,9 +11,12 @@ export TOKENIZERS_PARALLELISM ?= false
 
 venv: $(STAMP)
 
-# System libraries the wheels need but do not ship: Mesa's EGL (MuJoCo rendering on the CPU) and libusb
-# (open3d imports it). Installed with apt-get when missing and we are root; otherwise a clear error.
-SYSLIBS := libEGL_mesa.so.0:libegl-mesa0 libEGL.so.1:libegl1 libGL.so.1:libgl1 libusb-1.0.so.0:libusb-1.0-0
+# System libraries the wheels need but do not ship: Mesa's EGL (MuJoCo rendering on the CPU), libusb (open3d
+# imports it) and FFmpeg's shared libraries (torchcodec, LeRobot's video decoder, loads them at every LeRobot
+# import and prints a long traceback without them). Installed with apt-get when missing and we are root;
+# otherwise a clear error.
+SYSLIBS := libEGL_mesa.so.0:libegl-mesa0 libEGL.so.1:libegl1 libGL.so.1:libgl1 libusb-1.0.so.0:libusb-1.0-0 \
+	libavdevice.so.:ffmpeg
 sysdeps:
 	@missing=""; \
 	for pair in $(SYSLIBS); do lib=$${pair%%:*}; pkg=$${pair##*:}; \

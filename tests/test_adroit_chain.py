@@ -82,8 +82,10 @@ def test_collect_train_eval_on_adroit_point_clouds(tmp_path):
         [
             "lerobot-sodp-finetune", f"--policy.path={model}", "--env.type=adroit", "--env.task=door",
             "--env.episode_length=12", "--finetune.n_envs=2", "--finetune.total_env_steps=24",
-            "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
-            "--finetune.torch_threads=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'FT'}",
+            "--finetune.n_init_episodes=2", "--finetune.max_init_episodes=2",
+            "--finetune.critic_warmup_iterations=0", "--finetune.minibatch_size=8",
+            "--finetune.n_eval_episodes=2", "--finetune.torch_threads=1", "--policy.device=cpu",
+            f"--output_dir={tmp_path / 'FT'}",
         ]
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]

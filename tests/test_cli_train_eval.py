@@ -15,6 +15,9 @@ def trained(tmp_path_factory):
     out = tmp / "O"
     res = run_cli(sodp_train_args("local/x", root, out))
     assert res.returncode == 0, res.stderr[-3000:]
+    # a first run without noise: LeRobot's video decoder finds FFmpeg's libraries (`make sysdeps`), so no
+    # torchcodec traceback precedes the training log
+    assert "Traceback" not in res.stderr and "Could not load libtorchcodec" not in res.stderr
     return out / "checkpoints" / "last" / "pretrained_model"
 
 

@@ -143,3 +143,22 @@ def test_render_frames_off_returns_black_frames_and_keeps_the_episode():
     finally:
         on.close()
         off.close()
+
+
+def test_video_episodes_films_only_the_first_envs_of_each_task():
+    """lerobot-eval films the first 10 episodes of a task; `video_episodes=1` renders real frames for env 0
+    of each task group only, the others return black frames of the same size."""
+    cfg = MetaworldStateEnvConfig(task="reach-v3,drawer-close-v3", render_size=16, video_episodes=1)
+    groups = cfg.create_envs(n_envs=3)
+    assert sorted(groups) == ["drawer-close-v3", "reach-v3"]
+    for task in groups:
+        vec = groups[task][0]
+        vec.reset(seed=0)
+        frames = [env.render() for env in vec.envs]
+        assert frames[0].shape == (16, 16, 3) and frames[0].any()
+        assert all(f.shape == (16, 16, 3) and not f.any() for f in frames[1:])
+        vec.close()
+    every = MetaworldStateEnvConfig(task="reach-v3", render_size=16).create_envs(n_envs=2)["reach-v3"][0]
+    every.reset(seed=0)
+    assert all(env.render().any() for env in every.envs)
+    every.close()

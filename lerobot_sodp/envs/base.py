@@ -1,4 +1,4 @@
-"""What lerobot-sodp-finetune (and our lerobot-eval suites) need of an env config, declared once.
+"""What lerobot-sodp-finetune and our lerobot-eval suites need of an env config, declared once.
 
 An env config that subclasses `FinetuneEnvConfig` names its tasks, makes one un-vectorised env per task
 (optionally running full-length episodes that do not stop at the first success, as fine-tuning does), says
@@ -17,6 +17,10 @@ from lerobot.envs.configs import EnvConfig
 
 @dataclass
 class FinetuneEnvConfig(EnvConfig, abc.ABC):
+    # How many of each task's lerobot-eval envs render real frames for its videos (lerobot-eval films the
+    # first 10 episodes of every task; the other envs return black frames without rendering). None = all.
+    video_episodes: int | None = None
+
     @property
     @abc.abstractmethod
     def episode_length(self) -> int:

@@ -1,8 +1,7 @@
 """`--env.type=metaworld_state`: state-based Meta-World (39-d observation, 4-d action) for LeRobot.
 
-LeRobot's built-in `metaworld` env is pixel-only; SODP's Meta-World results are state-based, so we ship
-our own.
-This module stays cheap to import: Meta-World and MuJoCo load only when an env is made.
+LeRobot's built-in `metaworld` env is pixel-only; SODP's Meta-World results are state-based, so we ship our
+own. This module stays cheap to import: Meta-World and MuJoCo load only when an env is made.
 """
 
 from __future__ import annotations

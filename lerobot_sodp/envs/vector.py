@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import sys
 import types
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.vector import AutoresetMode
+
+if TYPE_CHECKING:
+    from lerobot_sodp.envs.base import FinetuneEnvConfig
 
 _FORKSERVER_PRELOAD: list[str] = []
 
@@ -74,23 +80,41 @@ def make_vector_env(
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
-def make_eval_envs(env_cfg, n_envs: int, use_async: bool) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+class UnfilmedEnv(gym.Wrapper):
+    """An evaluation env whose episodes are not filmed: `render()` returns a black frame of the env's size
+    without rendering. lerobot-eval films the first 10 episodes of every task, and on a CPU those renders
+    cost most of an evaluation; `--env.video_episodes` keeps the real frames for a few."""
+
+    def render(self):
+        size = int(getattr(self.env.unwrapped, "render_size", 64))
+        return np.zeros((size, size, 3), dtype=np.uint8)
+
+
+def _eval_env(env_cfg: FinetuneEnvConfig, task: str, filmed: bool) -> gym.Env:
+    env = env_cfg.make_single_env(task)
+    return env if filmed else UnfilmedEnv(env)
+
+
+def make_eval_envs(
+    env_cfg: FinetuneEnvConfig, n_envs: int, use_async: bool
+) -> dict[str, dict[int, gym.vector.VectorEnv]]:
     """{task_name: {0: VectorEnv}}, one group per task, as lerobot-eval expects for multi-task suites.
 
     Async groups start their worker processes only when first used (LeRobot's own lazy vector env, which
     lerobot-eval closes after each task): eagerly, `--env.task=mt50` would start 50 x n_envs workers at once.
+    Env i of a group renders real frames only if i < `env_cfg.video_episodes` (None: all).
     """
     from lerobot.envs.utils import _LazyAsyncVectorEnv
 
+    filmed = env_cfg.video_episodes
     out = {}
     for name in env_cfg.task_names():
-
-        def make_one(name: str = name) -> gym.Env:
-            return env_cfg.make_single_env(name)
-
+        fns = [
+            functools.partial(_eval_env, env_cfg, name, filmed is None or i < filmed) for i in range(n_envs)
+        ]
         if use_async and n_envs > 1:
             preload_in_forkserver(env_cfg.worker_modules)
-            out[name] = {0: _LazyAsyncVectorEnv([make_one] * n_envs)}
+            out[name] = {0: _LazyAsyncVectorEnv(fns)}
         else:
-            out[name] = {0: make_vector_env(make_one, n_envs, use_async=False)}
+            out[name] = {0: gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)}
     return out

@@ -1,6 +1,5 @@
 """Pushing a fine-tuned checkpoint to the Hub the way lerobot-train does: the policy files, its processors,
-the
-run's config and a model card, in one commit."""
+the run's config and a model card, in one commit."""
 
 from __future__ import annotations
 

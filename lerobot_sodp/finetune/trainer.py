@@ -120,7 +120,9 @@ class Finetuner:
             if not pcfg.state_input_keys:
                 raise ValueError("--finetune.advantage=gae needs a state observation for the critic")
             in_dim = sum(math.prod(self.obs_shapes[k]) for k in pcfg.state_input_keys)
-            self.critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(self.device)
+            with torch.random.fork_rng(devices=[]):  # the same initial critic on every process
+                torch.manual_seed(cfg.seed)
+                self.critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(self.device)
             self.critic_params = list(self.critic.parameters())
             self.optimizers["critic"] = torch.optim.Adam(self.critic_params, lr=ft.critic_lr, eps=1e-5)
         self.return_scaler = adv_lib.ReturnScaler(ft.gamma) if ft.running_reward_scale else None

@@ -171,6 +171,7 @@ def main(cfg: DemoConfig) -> None:
             "--env.type=metaworld_state",
             f"--env.task={','.join(tasks)}",
             "--env.render_size=128",
+            "--env.video_episodes=1",  # one video per task; rendering every episode was half the demo's time
             "--eval.use_async_envs=false",  # one process: on 2 cores worker processes only add overhead
             f"--eval.n_episodes={cfg.eval_episodes}",
             f"--eval.batch_size={cfg.eval_episodes}",
