@@ -1,10 +1,12 @@
 """Fine-tune throughput vs raw env throughput on the same envs (issue 5 goal: >= 50%).
 
-    .venv/bin/python eval/bench_finetune.py --policy_path=CKPT [--task=reach-v3 --n_envs=2 --iterations=2]
+    .venv/bin/python eval/bench_finetune.py --policy_path=CKPT [--task=reach-v3 --n_envs=8 --iterations=1]
         [--repeats=3]
 
 Raw: random actions through the same chunked AsyncVectorEnv (one IPC per chunk, as the fine-tuner uses).
-Fine-tune: full iterations of the trainer (rollout with chain recording + PPO/BC update), seeding disabled.
+Fine-tune: full iterations of the trainer at its defaults (rollout with chain recording, GAE, PPO + BC +
+critic update), in the steady state: no seeding, no critic warm-up, and a target buffer filled from one
+untimed rollout so that the BC term costs what it costs in a run.
 """
 
 import argparse
@@ -41,6 +43,11 @@ def measure(trainer, args) -> tuple[float, float, float, float, int]:
             steps += int(np.sum(vec_step_wait(vec, None)[4]["chunk_env_steps"]))
     raw = steps / (time.perf_counter() - t0)
 
+    if trainer.target is not None and len(trainer.target) == 0:  # BC needs pairs to train on
+        trainer.rollout()
+        st = trainer.storage
+        for e in range(st.rewards.shape[1]):
+            trainer.target.add_episode({k: v[:, e] for k, v in st.obs.items()}, st.chains[:, e, -1])
     steps, t_roll, t_upd = 0, 0.0, 0.0
     for _ in range(args.iterations):
         t0 = time.perf_counter()
@@ -59,8 +66,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--policy_path", required=True)
     ap.add_argument("--task", default="reach-v3")
-    ap.add_argument("--n_envs", type=int, default=2)
-    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--n_envs", type=int, default=8)
+    ap.add_argument("--iterations", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=1, help="measure raw and fine-tune this many times")
     ap.add_argument("--device", default="cpu", help="learner device (cuda: sampler and update on a GPU)")
     ap.add_argument("--torch_threads", type=int, default=1)
@@ -88,6 +95,7 @@ def main() -> None:
             finetune=FinetuneConfig(
                 n_envs=args.n_envs,
                 n_init_episodes=0,
+                critic_warmup_iterations=0,
                 eval_freq=-1,
                 save_freq=0,
                 torch_threads=args.torch_threads,
