@@ -79,8 +79,9 @@ class FinetuneConfig:
     # First fine-tune iterations that train the critic only (the planner is not updated), so that the first
     # advantages come from a fitted baseline.
     critic_warmup_iterations: int = 2
-    # PPO clip range of the per-denoising-step ratio at the last denoising step.
-    clip_eps: float = 0.01
+    # PPO clip range of the per-denoising-step ratio at the last denoising step (measured against DPPO's
+    # 0.01 at this budget: eval/README.md).
+    clip_eps: float = 0.05
     # Clip range at the noisiest fine-tuned step; the steps in between interpolate exponentially (DPPO:
     # early steps' ratios are sharp). None = clip_eps at every step.
     clip_eps_base: float | None = None
