@@ -82,6 +82,8 @@ def test_short_metaworld_finetune_then_lerobot_eval(pretrained, tmp_path):
 
 @pytest.mark.slow
 def test_acceptance_cli(pretrained, tmp_path):
+    """The literal command at every other default: the 30-step planner never succeeds on reach, so seeding
+    runs its whole max_init_episodes budget (40 episodes, 20k env steps) before the 2 fine-tune iterations."""
     out = tmp_path / "O"
     res = run_cli(
         [
@@ -89,7 +91,8 @@ def test_acceptance_cli(pretrained, tmp_path):
             "--env.task=reach-v3",
             "--finetune.n_envs=2", "--finetune.total_env_steps=2000", "--policy.device=cpu",
             f"--output_dir={out}",
-        ]
+        ],
+        timeout=1800,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     _check_run(out)
