@@ -6,7 +6,8 @@ One command, six stages, each a subprocess of a real CLI:
 1. `lerobot-sodp-collect --behavior=sac` per task (SAC's whole replay buffer is kept);
 2. `lerobot-sodp-convert --format=flat`: the first 50% (sub-optimal) multi-task and single-task sets, the
    last 50% (near-optimal), and the first 10/20% for the data-quality table;
-3. `lerobot-train` of the multi-task planner and of a single-task planner per fine-tune task;
+3. `lerobot-sodp-train` (lerobot-train with the in-memory data path) of the multi-task planner and of a
+   single-task planner per fine-tune task;
 4. `lerobot-sodp-finetune` per task x variant (reg=bc (SODP), none, kl, pretrain, objective=bc_only) x seed,
    and SAC from scratch with the same env-step budget;
 5. `lerobot-eval` of every checkpoint (the SAC models through `eval/reproduce_lib/sac_eval.py`);
@@ -14,10 +15,10 @@ One command, six stages, each a subprocess of a real CLI:
    hold, plus `results.json` (everything the report shows) and each run's `metrics.csv` under `metrics/`.
 
 Steps run as their inputs are ready, at most the preset's `parallel` cores at once (one per fine-tune, SAC or
-evaluation run; lerobot-train takes `train_slots`). Each step's folder `work/steps/<name>/` gets `done.json`
-last; a rerun skips finished steps and redoes unfinished ones, so an interrupted run continues where it
-stopped. Work files (buffers, datasets, checkpoints, logs) go to `eval/results/<preset>/work/`, git-ignored.
-Presets and their budgets: `eval/reproduce_lib/presets.py`.
+evaluation run; lerobot-sodp-train takes `train_slots`). Each step's folder `work/steps/<name>/` gets
+`done.json` last; a rerun skips finished steps and redoes unfinished ones, so an interrupted run continues
+where it stopped. Work files (buffers, datasets, checkpoints, logs) go to `eval/results/<preset>/work/`,
+git-ignored. Presets and their budgets: `eval/reproduce_lib/presets.py`.
 """
 
 from __future__ import annotations

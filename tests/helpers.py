@@ -69,6 +69,15 @@ def sodp_train_args(
 
 def run_cli(args: list[str], timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
     """Run one of the venv's console scripts offline; fail with its output if it exits non-zero."""
+    return _run([str(VENV_BIN / args[0]), *args[1:]], timeout, env)
+
+
+def run_module(module: str, args: list[str], timeout: int = 600, env: dict | None = None):
+    """`python -m module args` as `run_cli` runs a script: for commands not yet installed in the venv."""
+    return _run([sys.executable, "-m", module, *args], timeout, env)
+
+
+def _run(cmd: list[str], timeout: int, env: dict | None) -> subprocess.CompletedProcess:
     full_env = {
         **os.environ,
         "HF_HUB_OFFLINE": "1",
@@ -76,7 +85,4 @@ def run_cli(args: list[str], timeout: int = 600, env: dict | None = None) -> sub
         "WANDB_MODE": "disabled",
         **(env or {}),
     }
-    exe = str(VENV_BIN / args[0])
-    return subprocess.run(
-        [exe, *args[1:]], capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO_ROOT
-    )
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO_ROOT)

@@ -15,7 +15,12 @@ SCRIPTS = sorted(
 
 def test_the_distribution_declares_its_commands():
     names = [name for name, _ in SCRIPTS]
-    assert names == ["lerobot-sodp-collect", "lerobot-sodp-convert", "lerobot-sodp-finetune"]
+    assert names == [
+        "lerobot-sodp-collect",
+        "lerobot-sodp-convert",
+        "lerobot-sodp-finetune",
+        "lerobot-sodp-train",
+    ]
 
 
 @pytest.mark.parametrize(("name", "target"), SCRIPTS, ids=[name for name, _ in SCRIPTS])

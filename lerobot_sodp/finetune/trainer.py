@@ -194,12 +194,15 @@ class Finetuner:
         )
 
     def _pretrain_batches(self):
+        """reg=pretrain's batches: the pre-training loss's windows, gathered a batch at a time in memory."""
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
         from lerobot.datasets.factory import resolve_delta_timestamps
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+        from lerobot_sodp.data.loading.dataset import make_pretrain_dataset
 
         spec = self.ft.pretrain_dataset
         meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
-        dataset = LeRobotDataset(
+        dataset = make_pretrain_dataset(
             spec.repo_id, root=spec.root, delta_timestamps=resolve_delta_timestamps(self.policy.config, meta)
         )
         generator = torch.Generator().manual_seed(self.cfg.seed + self.rank)

@@ -2,7 +2,8 @@
 
 1. Collect a small sub-optimal multi-task dataset: Meta-World's scripted expert policies with Gaussian action
    noise and a share of uniformly random actions (an honest, documented behaviour source; see README "Demo").
-2. Pre-train one task-agnostic SODP planner on all tasks with `lerobot-train` (no task id, no reward).
+2. Pre-train one task-agnostic SODP planner on all tasks with `lerobot-sodp-train` (LeRobot's `lerobot-train`
+   with the in-memory data path; no task id, no reward).
 3. Evaluate it on every task with `lerobot-eval --env.type=metaworld_state`.
 4. Print a per-task table: success of the behaviour data beside the success of the planner.
 
@@ -35,12 +36,12 @@ class DemoConfig:
     noise: float = 0.5
     # Probability that a step's action is replaced by a uniformly random one.
     random_action_prob: float = 0.3
-    # lerobot-train steps and batch size for pre-training.
+    # lerobot-sodp-train steps and batch size for pre-training.
     steps: int = 4000
     batch_size: int = 64
     # lerobot-eval episodes per task (run as one vectorised batch per task).
     eval_episodes: int = 10
-    # Training preset passed to lerobot-train --config_path.
+    # Training preset passed to lerobot-sodp-train --config_path.
     preset: Path = REPO_ROOT / "policies" / "sodp_metaworld_state.json"
     # Each run gets its own timestamped folder here.
     output_root: Path = REPO_ROOT / "outputs" / "demo"
@@ -146,9 +147,9 @@ def main(cfg: DemoConfig) -> None:
         run_dir / "collect.log",
     )
     run_step(
-        "2/3 pre-train SODP on all tasks (lerobot-train)",
+        "2/3 pre-train SODP on all tasks (lerobot-sodp-train: lerobot-train with the in-memory data path)",
         [
-            "lerobot-train",
+            "lerobot-sodp-train",
             f"--config_path={cfg.preset}",
             "--dataset.repo_id=local/sodp_demo",
             f"--dataset.root={data_root}",
