@@ -83,6 +83,10 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     assert set(order[:27]) == {"bc", "none", "bc_only"}
     single = plan.planners["single-reach-v3"]
     assert plan.steps["ft_reach-v3_single-reach-v3_bc_seed1"].deps == (single.step,)
+    # its cached planners came from lerobot-train; the other presets pre-train through the fast data path
+    assert Path(plan.steps[plan.planners["multi"].step].cmd[0]).name == "lerobot-train"
+    smoke = rp.build_plan(rp.PRESETS["smoke"], ("main",), tmp_path / "smoke")
+    assert Path(smoke.steps[smoke.planners["multi"].step].cmd[0]).name == "lerobot-sodp-train"
     # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
     assert p.ft_total_env_steps_flag == 99_500
     assert 24 * 4000 < p.ft_total_env_steps_flag <= 25 * 3990

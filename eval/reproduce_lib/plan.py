@@ -36,7 +36,7 @@ def _lam(x: float) -> str:
 
 @dataclass
 class Planner:
-    """A pre-trained checkpoint: its lerobot-sodp-train step and the dataset it learned from."""
+    """A pre-trained checkpoint: its pre-training step and the dataset it learned from."""
 
     label: str
     step: str
@@ -155,7 +155,7 @@ class Plan:
         name = f"pretrain_{data_step.removeprefix('data_')}_s{steps}"
         p = self.preset
         cmd = [
-            str(BIN / "lerobot-sodp-train"),  # lerobot-train with the in-memory data path
+            str(BIN / p.train_command),
             f"--config_path={REPO_ROOT / config_path}",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",

@@ -56,6 +56,9 @@ class Preset:
     single_task_finetune: bool = True
     # Seed of the SAC runs that make the data (a baseline run with the same seed and budget is the same run).
     collect_seed: int = 0
+    # The pre-training command: lerobot-sodp-train (lerobot-train with the in-memory data path, the same
+    # weights for the same seed) or lerobot-train itself.
+    train_command: str = "lerobot-sodp-train"
     # lerobot-train preset, batch size and data-loading workers.
     config_path: str = "policies/sodp_metaworld_state.json"
     batch_size: int = 64
@@ -191,6 +194,9 @@ class CpuSmall(Preset):
     # SAC from scratch at the fine-tune budget: one seed (3 x 100k SAC steps is already ~75 core-minutes).
     sac_baseline_seeds: tuple[int, ...] | None = (0,)
     ft_eval_freq: int = 5
+    # Its committed run pre-trained through lerobot-train (before lerobot-sodp-train existed); the step cache
+    # keys on the command, so this keeps those cached planners valid.
+    train_command: str = "lerobot-train"
 
 
 @dataclass(frozen=True)
