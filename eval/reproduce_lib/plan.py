@@ -13,7 +13,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from reproduce_lib.presets import VARIANTS, Preset
+from reproduce_lib.presets import CORE_VARIANTS, VARIANTS, Preset
 from reproduce_lib.steps import Step, step_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -325,6 +325,13 @@ class Plan:
         return None
 
 
+def _add_sac_baselines(plan: Plan) -> None:
+    """SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)."""
+    for seed in plan.preset.baseline_seeds:
+        for task in plan.preset.finetune_tasks:
+            plan.evaluate_sac(plan.sac(task, plan.preset.ft_env_steps, seed), task)
+
+
 def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     """All steps of the requested tables, in priority order (data, pre-training, fine-tuning, evaluation)."""
     unknown = [t for t in tables if t not in TABLES]
@@ -346,13 +353,21 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     singles = {t: plan.planner((t,), MAIN_SELECT, p.single_task_steps) for t in p.finetune_tasks}
     plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
 
-    # (4) fine-tuning, main table first (its variants in order, each over its seeds); the extra tables'
-    # planners and runs after it
+    # (4) fine-tuning, main table first: the core variants seed by seed (an interrupted run leaves every
+    # variant with the same seeds), each run's evaluation right after it; SAC from scratch; then the
+    # ablations the same way; the extra tables' planners and runs after that
     main_runs = []
-    for variant in p.variants:
-        for seed in p.seeds_of(variant):
-            for task in p.finetune_tasks:
-                main_runs.append(plan.finetune(multi, task, variant, seed))
+    core = [v for v in p.variants if v in CORE_VARIANTS]
+    ablations = [v for v in p.variants if v not in CORE_VARIANTS]
+    for group in (core, ablations):
+        seeds = sorted({seed for v in group for seed in p.seeds_of(v)})
+        for seed in seeds:
+            for variant in (v for v in group if seed in p.seeds_of(v)):
+                for task in p.finetune_tasks:
+                    main_runs.append(plan.finetune(multi, task, variant, seed))
+                    plan.evaluate(main_runs[-1], plan.ft_ckpt(main_runs[-1]), (task,), task)
+        if group is core:
+            _add_sac_baselines(plan)
     for t, single in singles.items():
         plan.evaluate(single.step, single.ckpt, (t,), t)
     if p.single_task_finetune:
@@ -386,11 +401,6 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
             plan.evaluate(planner.step, planner.ckpt, (task,), task, env_type="adroit")
             for seed in p.seeds:
                 plan.finetune(planner, task, "bc", seed)
-    # SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)
-    for seed in p.baseline_seeds:
-        for task in p.finetune_tasks:
-            plan.evaluate_sac(plan.sac(task, p.ft_env_steps, seed), task)
-
     # (5) evaluation of every fine-tuned checkpoint on its task (and on the others for forgetting)
     for s in plan.find(kind="finetune"):
         task = s.meta["task"]
