@@ -1,12 +1,12 @@
 """Fast LeRobotDataset v3 writer for whole episodes of non-image data.
 
 LeRobot's `add_frame`/`save_episode` path validates every frame in Python, builds one `datasets.Dataset`
-per episode and rewrites `info.json`/`stats.json` after each episode: about 1.5k frames/s. Replay
-buffers hold tens of millions of transitions, so this module writes the same v3 files directly with
-pyarrow (data parquet, `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`, `meta/episodes/`),
-using LeRobot's schemas and `aggregate_stats` and per-episode stats equal to its `compute_episode_stats`
-(`fast_stats`), so that `LeRobotDataset(repo_id, root=...)` reads it exactly as it reads a dataset written
-frame by frame.
+per episode and rewrites `info.json`/`stats.json` after each episode (its rate is in eval/README.md's
+converter benchmark). Replay buffers hold tens of millions of transitions, so this module writes the same
+v3 files directly with pyarrow (data parquet, `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
+`meta/episodes/`), using LeRobot's schemas and `aggregate_stats` and per-episode stats equal to its
+`compute_episode_stats` (`fast_stats`), so that `LeRobotDataset(repo_id, root=...)` reads it exactly as it
+reads a dataset written frame by frame.
 
 Everything is written to a temporary sibling folder that is moved into place only on success.
 """
