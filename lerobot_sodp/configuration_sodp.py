@@ -7,6 +7,7 @@ language and no return conditioning. Inputs are state vectors (`observation.stat
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -157,14 +158,22 @@ class SODPConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         """Reject inputs the planner cannot use, naming the feature and the expected shape.
 
-        Camera images are not an SODP input (state or point clouds only); they are ignored, not an error.
+        Camera images are not an SODP input (state or point clouds only): a dataset with nothing else is
+        refused, and next to a state or a point cloud they are ignored with a warning.
         """
-        feats = {k: ft for k, ft in (self.input_features or {}).items() if ft.type is not FeatureType.VISUAL}
+        inputs = self.input_features or {}
+        feats = {k: ft for k, ft in inputs.items() if ft.type is not FeatureType.VISUAL}
+        cameras = sorted(k for k, ft in inputs.items() if ft.type is FeatureType.VISUAL)
         if not self.state_input_keys and self.pointcloud_feature is None:
             raise ValueError(
                 "SODP needs at least one usable observation: 'observation.state' (S,), "
-                "'observation.environment_state' (S,) or 'observation.pointcloud' (N, 3|6). "
-                f"Got input features: {sorted(feats)}."
+                "'observation.environment_state' (S,) or 'observation.pointcloud' (N, 3|6); camera images "
+                f"are not an SODP input. Got input features: {sorted(inputs)}."
+            )
+        if cameras:
+            used = self.state_input_keys + ([OBS_POINTCLOUD] if self.pointcloud_feature is not None else [])
+            logging.getLogger(__name__).warning(
+                f"SODP does not read camera images: {cameras} are ignored (the planner conditions on {used})."
             )
         for key in self.state_input_keys:
             if len(feats[key].shape) != 1:

@@ -4,12 +4,16 @@
 As in LeRobot's Diffusion Policy (`DiffusionPolicy` around `DiffusionModel`), the policy stays thin; the RL
 fine-tuner takes the planner itself (its denoising-chain API: `sample_chain`, `chain_log_probs`), which
 shares every formula with inference through `lerobot_sodp.diffusion`.
+
+No `from __future__ import annotations` here: LeRobot's policy contract test reads the `config` annotation of
+`SODPPolicy.__init__` with `inspect.signature` and `issubclass`, which needs the class, not a string.
 """
 
-from __future__ import annotations
-
 import copy
+import json
+import os
 from collections import deque
+from pathlib import Path
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -17,6 +21,7 @@ from lerobot.policies.utils import populate_queues
 from torch import Tensor, nn
 
 from lerobot_sodp import diffusion
+from lerobot_sodp.compat import describe, feature_mismatches, planner_features
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD
 from lerobot_sodp.diffusion import ChainSample, NoiseSchedule
@@ -65,7 +70,7 @@ class SODPPlanner(nn.Module):
             )  # fmt: skip
         self.schedule = NoiseSchedule.from_config(config)
 
-    def __deepcopy__(self, memo: dict) -> SODPPlanner:
+    def __deepcopy__(self, memo: dict) -> "SODPPlanner":
         """Copies (EMA, the fine-tuner's frozen planner) share the config object: one source of settings."""
         memo[id(self.config)] = self.config
         new = self.__class__.__new__(self.__class__)
@@ -184,6 +189,45 @@ class SODPPolicy(PreTrainedPolicy):
             keys.append(OBS_POINTCLOUD)
         return keys
 
+    @classmethod
+    def from_pretrained(
+        cls, pretrained_name_or_path: str | Path, *, config: SODPConfig | None = None, **kwargs
+    ) -> "SODPPolicy":
+        """LeRobot's loader, after checking that `config` (lerobot-eval puts the env's action into it) has
+        the features the checkpoint was trained with: a mismatch is named here, not as a weight-size error."""
+        stored = Path(pretrained_name_or_path) / "config.json"
+        if config is not None and os.path.isdir(pretrained_name_or_path) and stored.is_file():
+            saved = json.loads(stored.read_text())
+            trained = {**saved.get("input_features", {}), **saved.get("output_features", {})}
+            wanted = {k: v for k, v in trained.items() if k in (*planner_features(config), ACTION)}
+            given = {**(config.input_features or {}), **(config.output_features or {})}
+            problems = feature_mismatches(wanted, given)
+            if problems:
+                raise ValueError(
+                    f"The planner at {pretrained_name_or_path} was trained on {describe(wanted)}, but is "
+                    f"asked to run with {describe(given)} (in lerobot-eval: the env's features): "
+                    + "; ".join(problems)
+                    + ". Evaluate it on the env and task it was pre-trained for."
+                )
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    def _check_observation(self, batch: dict[str, Tensor]) -> None:
+        """The env's observation has every input of the planner in its shape (B, *shape), else a clear error
+        naming the key and both shapes (instead of a tensor-size error inside the encoder)."""
+        for key in self.observation_keys:
+            expected = tuple(self.config.input_features[key].shape)
+            if key not in batch:
+                raise KeyError(
+                    f"The observation has no '{key}' {expected}, an input of this planner; it has "
+                    f"{sorted(batch)}. Run the planner on an env with the observations it was trained on."
+                )
+            got = tuple(batch[key].shape[1:])
+            if got != expected:
+                raise ValueError(
+                    f"The observation's '{key}' has shape {got} per env; this planner was trained on "
+                    f"{expected}. Run it on the env and task it was pre-trained for."
+                )
+
     def get_optim_params(self):
         return self.model.parameters()
 
@@ -240,6 +284,7 @@ class SODPPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """One action per call (B, A); a new chunk is planned every `n_action_steps` calls."""
+        self._check_observation(batch)
         batch = {k: v for k, v in batch.items() if k in self.observation_keys}
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:

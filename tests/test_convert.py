@@ -302,3 +302,20 @@ def test_help_documents_every_field():
     for field in dataclasses.fields(convert_script.ConvertConfig):
         assert f"--{field.name} " in res.stdout, field.name
     assert "first:F" in res.stdout and "trust" in res.stdout
+
+
+def test_mtdiff_enforces_metaworld_widths_unless_overridden(tmp_path, monkeypatch):
+    """Every episode 5-d: the width is not taken from the first episode, MTDiff's 4-d default holds."""
+    src = write_mtdiff(tmp_path / "in", {"reach-v2": [10, 10]})
+    for i, ep in enumerate(src["reach-v2"]):
+        wide = {**ep, "actions": np.concatenate([ep["actions"], ep["actions"][:, :1]], axis=1)}
+        np.savez_compressed(tmp_path / "in" / "reach-v2" / f"{i}.npz", **wide)
+    args = ("--format=mtdiff", f"--input={tmp_path / 'in'}", "--repo_id=local/w")
+    with pytest.raises(SystemExit) as exc:
+        run_main(monkeypatch, *args, f"--root={tmp_path / 'a'}")
+    msg = str(exc.value.code)
+    assert f"{tmp_path / 'in/reach-v2/0.npz'}: key 'actions' expected shape (T, 4), got (10, 5)" in msg
+    assert "--obs_dim / --action_dim set others" in msg
+    assert not (tmp_path / "a").exists()
+    run_main(monkeypatch, *args, f"--root={tmp_path / 'b'}", "--action_dim=5")
+    assert LeRobotDataset("local/w", root=tmp_path / "b").meta.features["action"]["shape"] == (5,)

@@ -15,6 +15,7 @@ from lerobot import envs, policies  # noqa: F401  (registers LeRobot's env/polic
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
 from lerobot_sodp.envs.base import require_finetune_env
 
 OBJECTIVES = ("ppo", "bc_only")
@@ -286,7 +287,11 @@ class FinetunePipelineConfig:
     def validate(self) -> None:
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
-        require_finetune_env(self.env)
+        tasks = require_finetune_env(self.env).task_names()  # an unknown task name fails here
+        if len(tasks) != 1:
+            raise ValueError(
+                f"fine-tuning is per task: --env.task names {len(tasks)} tasks ({tasks}); give one."
+            )
         if self.policy.type != "sodp":
             raise ValueError(
                 f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."
@@ -299,6 +304,16 @@ class FinetunePipelineConfig:
             )
         if self.output_dir is None:
             raise ValueError("Give --output_dir=<run folder>.")
+        planner = f"--policy.path={self.policy.pretrained_path}"
+        check_planner_fits_env(self.policy, self.env, planner)
+        if self.finetune.reg == "pretrain":
+            from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+            spec = self.finetune.pretrain_dataset
+            meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
+            check_planner_fits_dataset(
+                self.policy, meta.features, f"--finetune.pretrain_dataset.root={spec.root}"
+            )
         if self.push_to_hub and not self.repo_id:
             raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
         warning = partial_chain_bc_warning(self.finetune, self.policy.num_inference_steps)

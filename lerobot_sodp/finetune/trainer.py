@@ -134,12 +134,7 @@ class Finetuner:
         self.pretrain_batches = self._pretrain_batches() if ft.reg == "pretrain" else None
 
         # ---- Envs
-        tasks = self.env_cfg.task_names()
-        if len(tasks) != 1:
-            raise ValueError(
-                f"fine-tuning is per task: --env.task names {len(tasks)} tasks ({tasks}); give one."
-            )
-        self.task = tasks[0]
+        (self.task,) = self.env_cfg.task_names()  # one task: checked by cfg.validate()
         self.n_steps = ft.n_steps or math.ceil(self.env_cfg.episode_length / pcfg.n_action_steps)
         self.train_env = self._make_train_envs()
         self.eval_env = None

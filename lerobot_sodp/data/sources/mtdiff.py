@@ -2,8 +2,9 @@
 
 Each file holds `observations (T, obs)`, `actions (T, act)`, `rewards (T,)`, `terminals` or `dones (T,)`
 and optionally `success`/`successes (T,)` and `next_observations (T, obs)`. Episodes are read in numeric
-order of `i`; tasks are the folder names (as in the source, e.g. `reach-v2`). Shapes are checked from the
-.npy headers of every file up front; values (NaN/inf, 0/1 flags) when an episode is loaded.
+order of `i`; tasks are the folder names (as in the source, e.g. `reach-v2`). The layout is Meta-World's, so
+widths default to its 39-d state and 4-d action (`--obs_dim` / `--action_dim` override them). Shapes are
+checked from the .npy headers of every file up front; values (NaN/inf, 0/1 flags) when an episode is loaded.
 """
 
 from __future__ import annotations
@@ -12,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_sodp.constants import ACTION, METAWORLD_FPS, NEXT_DONE, NEXT_REWARD, NEXT_SUCCESS, OBS_STATE
+from lerobot_sodp.constants import (
+    ACTION,
+    METAWORLD_ACTION_DIM,
+    METAWORLD_FPS,
+    METAWORLD_OBS_DIM,
+    NEXT_DONE,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    OBS_STATE,
+)
 from lerobot_sodp.data.sources.formats import Source, SourceTask, replay_features
 from lerobot_sodp.data.sources.npz_header import npz_headers
 from lerobot_sodp.data.sources.validate import SourceError, check_array, check_flags, check_lengths, load_npz
@@ -44,7 +54,8 @@ def read_mtdiff(cfg) -> Source:
     if not task_dirs:
         raise SourceError(f"{root}: no task folder with <i>.npz episode files")
 
-    obs_dim, act_dim = cfg.obs_dim, cfg.action_dim
+    obs_dim = cfg.obs_dim or METAWORLD_OBS_DIM
+    act_dim = cfg.action_dim or METAWORLD_ACTION_DIM
     has_success: bool | None = None
     first_file: Path | None = None
     tasks = []
@@ -102,7 +113,10 @@ def _first(shapes: dict, keys: tuple[str, ...]) -> str:
 def _check_width(shapes: dict, path: Path, key: str, width: int | None) -> int:
     shape = shapes[key]
     if len(shape) != 2 or (width is not None and shape[1] != width):
-        raise SourceError(f"{path}: key '{key}' expected shape (T, {width if width else 'D'}), got {shape}")
+        raise SourceError(
+            f"{path}: key '{key}' expected shape (T, {width if width else 'D'}), got {shape} (mtdiff is "
+            "Meta-World's layout, 39-d state and 4-d action by default; --obs_dim / --action_dim set others)"
+        )
     return shape[1]
 
 
