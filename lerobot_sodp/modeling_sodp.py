@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.compat import describe, feature_mismatches, planner_features
+from lerobot_sodp.config_loading import private_tempdir
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD
 from lerobot_sodp.diffusion import ChainSample, NoiseSchedule
@@ -209,7 +210,8 @@ class SODPPolicy(PreTrainedPolicy):
                     + "; ".join(problems)
                     + ". Evaluate it on the env and task it was pre-trained for."
                 )
-        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        with private_tempdir():  # LeRobot's config loading (config=None) leaves a temp file otherwise
+            return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     def _check_observation(self, batch: dict[str, Tensor]) -> None:
         """The env's observation has every input of the planner in its shape (B, *shape), else a clear error

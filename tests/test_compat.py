@@ -1,6 +1,7 @@
 """Wrong planner/env/dataset combinations are refused before any work, with a message naming both sides."""
 
 import logging
+import tempfile
 
 import pytest
 import torch
@@ -11,6 +12,7 @@ from lerobot.policies.factory import make_policy
 from test_policy import make_config
 
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
+from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.envs.adroit_config import AdroitEnvConfig
@@ -59,17 +61,20 @@ def test_pointcloud_planner_on_metaworld_state_is_refused_and_matching_pairs_pas
 
 
 def test_finetune_cli_refuses_a_state_planner_on_adroit_before_writing_anything(state_planner, tmp_path):
-    out = tmp_path / "ft"
+    out, tmp = tmp_path / "ft", tmp_path / "tmp"
+    tmp.mkdir()
     res = run_cli(
         [
             "lerobot-sodp-finetune", f"--policy.path={state_planner}", "--env.type=adroit",
             "--env.task=door", "--policy.device=cpu", f"--output_dir={out}",
-        ]
+        ],
+        env={"TMPDIR": str(tmp)},
     )  # fmt: skip
     assert res.returncode != 0
     assert f"--policy.path={state_planner} does not fit --env.type=adroit --env.task=door" in res.stderr
     assert "observation.state: the planner needs (39,), got (24,)" in res.stderr
     assert not out.exists()  # the corrected command is not refused for a leftover folder
+    assert list(tmp.iterdir()) == []  # LeRobot's config loading leaves no temp JSON behind
 
 
 def test_lerobot_eval_loading_path_refuses_an_other_action_width(state_planner):
@@ -164,3 +169,14 @@ def test_finetune_task_names_are_checked_at_validation(state_planner, tmp_path, 
         cfg.validate()
     assert message in str(exc.value)
     assert not (tmp_path / "out").exists()
+
+
+def test_config_and_policy_loading_leave_no_temp_files(state_planner, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    PreTrainedConfig.from_pretrained(state_planner)
+    assert len(list(tmp_path.glob("*.json"))) == 1  # LeRobot's own loader leaks one
+    for leaked in tmp_path.glob("*.json"):
+        leaked.unlink()
+    assert load_policy_config(state_planner, ["--device=cpu"]).device == "cpu"
+    SODPPolicy.from_pretrained(state_planner)
+    assert list(tmp_path.iterdir()) == []

@@ -16,6 +16,7 @@ from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
+from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
 
 OBJECTIVES = ("ppo", "bc_only")
@@ -275,13 +276,13 @@ class FinetunePipelineConfig:
         if policy_path:
             cli_overrides = parser.get_cli_overrides("policy") or []
             local = resolve_policy_path(policy_path)
-            self.policy = PreTrainedConfig.from_pretrained(local, cli_overrides=cli_overrides)
+            self.policy = load_policy_config(local, cli_overrides)
             self.policy.pretrained_path = local
         elif self.resume and self.output_dir is not None:
             last = Path(self.output_dir) / "checkpoints" / "last" / "pretrained_model"
             if last.is_dir():
                 cli_overrides = parser.get_cli_overrides("policy") or []
-                self.policy = PreTrainedConfig.from_pretrained(last, cli_overrides=cli_overrides)
+                self.policy = load_policy_config(last, cli_overrides)
                 self.policy.pretrained_path = last
 
     def validate(self) -> None:

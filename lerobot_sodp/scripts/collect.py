@@ -23,6 +23,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
+from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.data.writing.output import DatasetOutputConfig
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
@@ -79,7 +80,7 @@ class CollectConfig(DatasetOutputConfig):
         policy_path = parser.get_path_arg("policy")
         if policy_path:
             cli_overrides = parser.get_cli_overrides("policy") or []
-            self.policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=cli_overrides)
+            self.policy = load_policy_config(policy_path, cli_overrides)
             self.policy.pretrained_path = Path(policy_path)
         if self.behavior not in BEHAVIORS:
             raise ValueError(f"--behavior must be one of {BEHAVIORS}, got {self.behavior!r}")
