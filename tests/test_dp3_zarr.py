@@ -36,7 +36,8 @@ def write_store(path: Path, zarr_format: int, arrays: dict[str, np.ndarray]) -> 
     root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
     for key, value in arrays.items():
         group, name = key.split("/")
-        chunks = (min(4, len(value)), *value.shape[1:])  # several chunks per array, as DP3 writes them
+        # several chunks per array, as DP3 writes them (zarr needs sizes >= 1, also for empty arrays)
+        chunks = tuple(max(1, d) for d in (min(4, len(value)), *value.shape[1:]))
         if zarr_format == 2:
             from numcodecs import Blosc  # DP3's compressor
 

@@ -85,7 +85,9 @@ def read_dp3_zarr(cfg) -> Source:
         if arr is not None and tuple(arr.shape) not in ((length,), (length, 1)):
             raise SourceError(f"{path}: array '{key}' expected shape ({length},), got {arr.shape}")
 
-    ends = check_episode_ends(np.asarray(arrays["meta/episode_ends"][:]), length, path)
+    ends = check_episode_ends(
+        read_rows(arrays["meta/episode_ends"], None, None, path, "meta/episode_ends"), length, path
+    )
     starts = np.concatenate(([0], ends[:-1]))
     n_points = points.shape[1]
     features = {
@@ -109,7 +111,7 @@ def read_dp3_zarr(cfg) -> Source:
 
     def load(i: int) -> dict[str, np.ndarray]:
         a, b = int(starts[i]), int(ends[i])
-        cloud = np.asarray(points[a:b])[..., : cfg.point_dim]
+        cloud = read_rows(points, a, b, path, "data/point_cloud")[..., : cfg.point_dim]
         if cloud.dtype.kind == "f" and not np.isfinite(cloud).all():
             bad = tuple(
                 int(j) + (a if k == 0 else 0) for k, j in enumerate(np.argwhere(~np.isfinite(cloud))[0])
@@ -125,10 +127,11 @@ def read_dp3_zarr(cfg) -> Source:
         }
         if reward is not None:
             frames[NEXT_REWARD] = check_array(
-                np.asarray(reward[a:b]).reshape(-1), path, "data/reward", ndim=1
+                read_rows(reward, a, b, path, "data/reward").reshape(-1), path, "data/reward", ndim=1
             )
         if success is not None:
-            frames[NEXT_SUCCESS] = check_flags(np.asarray(success[a:b]).reshape(-1), path, "data/success")
+            flags = read_rows(success, a, b, path, "data/success").reshape(-1)
+            frames[NEXT_SUCCESS] = check_flags(flags, path, "data/success")
         return frames
 
     provenance = {
@@ -166,8 +169,20 @@ def check_episode_ends(ends: np.ndarray, length: int, path: Path | str) -> np.nd
     return ends.astype(np.int64)
 
 
+def read_rows(arr, a: int | None, b: int | None, path: Path, key: str) -> np.ndarray:
+    """Rows a:b of a zarr array; a damaged chunk (truncated, bad codec data) is a SourceError."""
+    try:
+        return np.asarray(arr[a:b])
+    except Exception as err:  # the codecs (blosc, zstd, ...) raise RuntimeError, ValueError, ...
+        raise SourceError(
+            f"{path}: array '{key}' has an unreadable chunk in rows {a or 0}:{b if b is not None else ''} "
+            f"({type(err).__name__}: {err})"
+        ) from err
+
+
 def _rows(arr, a: int, b: int, path: Path, key: str) -> np.ndarray:
-    return check_array(np.asarray(arr[a:b]), path, key, width=arr.shape[1]).astype(np.float32, copy=False)
+    rows = read_rows(arr, a, b, path, key)
+    return check_array(rows, path, key, width=arr.shape[1]).astype(np.float32, copy=False)
 
 
 def _optional(group, key: str):
