@@ -11,18 +11,20 @@ them:
     checkpoints/last -> <env_steps>
 
 A checkpoint is written to a hidden sibling folder and renamed into place, and refused if any weight is not
-finite, so a NaN never reaches a checkpoint and a killed run never leaves a half-written `last`.
+finite, so a NaN never reaches a checkpoint; `last` is swapped with one atomic rename (LeRobot's
+`update_last_checkpoint` unlinks it first), so a kill at any moment leaves `last` on a complete checkpoint.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
 import draccus
 import torch
-from lerobot.common.train_utils import get_step_checkpoint_dir, save_training_state, update_last_checkpoint
+from lerobot.common.train_utils import get_step_checkpoint_dir, save_training_state
 from lerobot.optim import load_optimizer_state
 from lerobot.utils.constants import (
     CHECKPOINTS_DIR,
@@ -43,6 +45,23 @@ def rank_state_file(rank: int) -> str:
 
 def last_checkpoint_dir(output_dir: Path) -> Path:
     return Path(output_dir) / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
+
+
+def point_last_at(checkpoint_dir: Path) -> None:
+    """`checkpoints/last -> <checkpoint_dir>` in one rename: at no moment is there no `last`."""
+    link = checkpoint_dir.parent / f".{LAST_CHECKPOINT_LINK}.tmp"
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(checkpoint_dir.name)
+    os.replace(link, checkpoint_dir.parent / LAST_CHECKPOINT_LINK)
+
+
+def remove_partial_checkpoints(checkpoints: Path) -> list[Path]:
+    """Hidden `.<step>.tmp` folders a killed save left behind (never a checkpoint `last` points at)."""
+    partial = sorted(p for p in checkpoints.glob(".*.tmp") if p.is_dir() and not p.is_symlink())
+    for p in partial:
+        shutil.rmtree(p)
+    return partial
 
 
 def assert_finite(module: torch.nn.Module, what: str) -> None:
@@ -80,9 +99,11 @@ def save_checkpoint(
     if critic is not None:
         assert_finite(critic, "critic")
     final = get_step_checkpoint_dir(Path(output_dir), max(total_env_steps, env_steps), env_steps)
+    if final.is_dir():  # this step is saved (complete: only whole checkpoints are renamed into place)
+        point_last_at(final)
+        return final
+    remove_partial_checkpoints(final.parent)
     tmp = final.parent / f".{final.name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
     pretrained = tmp / PRETRAINED_MODEL_DIR
     policy.save_pretrained(pretrained)
     preprocessor.save_pretrained(pretrained)
@@ -95,10 +116,8 @@ def save_checkpoint(
         save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, state_dir / CRITIC)
     for rank, state in enumerate(rank_states):
         torch.save(state, state_dir / rank_state_file(rank))
-    if final.exists():  # the same step saved twice (e.g. a signal right after a periodic save)
-        shutil.rmtree(final)
     tmp.rename(final)
-    update_last_checkpoint(final)
+    point_last_at(final)
     return final
 
 

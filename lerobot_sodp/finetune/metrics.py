@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from pathlib import Path
@@ -57,7 +58,11 @@ class MetricsLog:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_iteration is not None and self.path.exists():
-            rows = [r for r in read_metrics(self.path) if int(r["iteration"]) <= resume_iteration]
+            rows = [
+                r
+                for r in read_metrics(self.path, complete_only=True)
+                if int(r["iteration"]) <= resume_iteration
+            ]
             self._write_all(rows)
         elif not self.path.exists():
             self._write_all([])
@@ -79,9 +84,12 @@ class MetricsLog:
             csv.DictWriter(f, fieldnames=COLUMNS).writerow({k: _fmt(row.get(k)) for k in COLUMNS})
 
 
-def read_metrics(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+def read_metrics(path: Path, complete_only: bool = False) -> list[dict]:
+    """The rows of a metrics.csv; `complete_only` drops a last line a killed process left unfinished."""
+    text = Path(path).read_text()
+    if complete_only and text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    return list(csv.DictReader(io.StringIO(text, newline="")))
 
 
 def plot_learning_curve(csv_path: Path, png_path: Path, title: str = "") -> Path:

@@ -15,7 +15,6 @@ transition's point cloud and hand state are recorded alongside, in insertion ord
 from __future__ import annotations
 
 import shutil
-import uuid
 from pathlib import Path
 
 import gymnasium as gym
@@ -23,6 +22,7 @@ import numpy as np
 
 from lerobot_sodp.data.collection.collectors import train_sac
 from lerobot_sodp.data.sources.flat_npz import episode_ends
+from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
 
 
 class PointCloudRecorder(gym.Wrapper):
@@ -61,16 +61,16 @@ def write_dp3_zarr(
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} already exists; pass --overwrite=true to replace it")
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(path)
+    tmp = staging_dir(path)
     try:
         root = zarr.open_group(str(tmp), mode="w")
         data = root.require_group("data")
         for key, value in arrays.items():
             data.create_array(key, data=value, chunks=(min(len(value), 100), *value.shape[1:]))
         root.require_group("meta").create_array("episode_ends", data=np.asarray(ends, dtype=np.int64))
-        if path.exists():
-            shutil.rmtree(path)
-        tmp.rename(path)
+        move_into_place(tmp, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return path

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from lerobot_sodp.constants import (
     OBS_POINTCLOUD,
     OBS_STATE,
 )
+from lerobot_sodp.data.writing.staging import remove_stale_staging, staging_dir
 from lerobot_sodp.data.writing.writer import MIN_EPISODE_FRAMES, Episode
 
 logger = logging.getLogger(__name__)
@@ -274,7 +274,8 @@ def train_sac(
     model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=steps, callback=_Bar())
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / f".{task}.tmp-{uuid.uuid4().hex[:8]}"
+    remove_stale_staging(out_dir / task)
+    tmp = staging_dir(out_dir / task)
     tmp.mkdir()
     try:
         np.savez(tmp / f"{task}.npz", **flat.buffer())

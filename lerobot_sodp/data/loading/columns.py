@@ -25,7 +25,6 @@ import json
 import logging
 import os
 import shutil
-import uuid
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
+
+from lerobot_sodp.data.writing.staging import remove_stale_staging, staging_dir
 
 logger = logging.getLogger(__name__)
 
@@ -246,7 +247,8 @@ def _build_cache(
     """Write the columns as .npy files into a temporary sibling, then rename it into place."""
     logger.info(f"Building the column cache {cache_dir} ({num_rows} rows)")
     cache_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache_dir.parent / f".{cache_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
+    remove_stale_staging(cache_dir)  # a build killed earlier (a live one of another rank is kept)
+    tmp = staging_dir(cache_dir)
     tmp.mkdir()
     try:
         names = {s.key: f"col{i}.npy" for i, s in enumerate(specs)}

@@ -2,5 +2,6 @@
 
 `writer` writes the parquet data and metadata directly (stats from `fast_stats`, equal to LeRobot's) instead
 of LeRobot's frame-by-frame path, which is too slow for replay buffers; `output` holds the output fields
-both dataset CLIs share and `hub` the push and pull done the LeRobot way.
+both dataset CLIs share, `hub` the push and pull done the LeRobot way, and `staging` the hidden sibling
+folders every output (datasets, buffers, caches) is written in and moved into place from.
 """

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import uuid
 from collections.abc import Iterable
 from copy import deepcopy
 from dataclasses import dataclass
@@ -41,6 +40,7 @@ from lerobot.utils.utils import flatten_dict
 from tqdm import tqdm
 
 from lerobot_sodp.data.writing.fast_stats import episode_stats
+from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
 
 logger = logging.getLogger(__name__)
 
@@ -96,26 +96,16 @@ def write_dataset(
     if root.exists() and not overwrite:
         raise FileExistsError(f"Output root {root} already exists; pass overwrite=True (--overwrite=true).")
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.parent / f".{root.name}.tmp-{uuid.uuid4().hex[:8]}"
+    remove_stale_staging(root)  # what a killed run of the same output left
+    tmp = staging_dir(root)
     tmp.mkdir()
     try:
         _write_into(tmp, episodes, repo_id, fps, features, provenance, robot_type, show_progress, total)
-        _move_into_place(tmp, root)
+        move_into_place(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return root
-
-
-def _move_into_place(tmp: Path, root: Path) -> None:
-    """Replace `root` by `tmp` with renames only, so a crash never leaves a half-written root."""
-    if root.exists():
-        trash = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
-        root.rename(trash)
-        tmp.rename(root)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        tmp.rename(root)
 
 
 def full_features(features: dict[str, dict]) -> dict[str, dict]:
