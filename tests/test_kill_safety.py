@@ -53,3 +53,32 @@ def test_stale_staging_of_a_dead_writer_is_removed_and_a_live_ones_kept(tmp_path
         p.mkdir()
     assert remove_stale_staging(target) == [stale]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, other.name])
+
+
+def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path):
+    import pytest
+    from lerobot.configs.policies import PreTrainedConfig
+    from test_policy import make_config
+
+    from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
+    from lerobot_sodp.finetune.config import FinetunePipelineConfig
+    from lerobot_sodp.modeling_sodp import SODPPolicy
+
+    planner = tmp_path / "planner"
+    SODPPolicy(make_config()).save_pretrained(planner)
+    out = tmp_path / "run"
+    MetricsLog(out / "metrics.csv").append({"phase": "pretrained", "iteration": 0, "env_steps": 0})
+
+    def config() -> FinetunePipelineConfig:
+        policy = PreTrainedConfig.from_pretrained(planner)
+        policy.pretrained_path = planner
+        return FinetunePipelineConfig(env=ToyTargetEnvConfig(), policy=policy, output_dir=out, resume=True)
+
+    cfg = config()
+    cfg.validate()
+    assert cfg.resume is False
+    cfg.validate()  # every process validates: the second look accepts the folder too
+    assert read_metrics(MetricsLog(out / "metrics.csv").path) == []  # the fresh run's file starts empty
+    (out / "checkpoints" / "000100").mkdir(parents=True)  # a checkpoint but no `last`: not ours to guess
+    with pytest.raises(FileNotFoundError, match="checkpoints/last does not exist"):
+        config().validate()

@@ -321,10 +321,19 @@ class FinetunePipelineConfig:
         if warning:
             logger.warning(warning)
         out = Path(self.output_dir)
-        if self.resume:
-            if not (out / "checkpoints" / "last").exists():
+        if self.resume and not (out / "checkpoints" / "last").exists():
+            if not (out / "metrics.csv").is_file() or any((out / "checkpoints").glob("[0-9]*")):
                 raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
-        elif out.exists() and any(out.iterdir()):
+            # A run of ours stopped (or killed) before its first checkpoint: nothing to resume, start over.
+            logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
+            self.resume = False
+            self._restarts_in_place = True  # later validations (every process) accept the folder too
+        elif (
+            not self.resume
+            and not getattr(self, "_restarts_in_place", False)
+            and out.exists()
+            and any(out.iterdir())
+        ):
             raise FileExistsError(
                 f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
                 "or choose a new folder."

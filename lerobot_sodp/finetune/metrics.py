@@ -52,7 +52,8 @@ def _fmt(value) -> str:
 
 
 class MetricsLog:
-    """Appends rows to `metrics.csv`; on resume, rows after the resumed iteration are dropped first."""
+    """Appends rows to `metrics.csv`; on resume, rows after the resumed iteration are dropped first, and a
+    fresh run starts an empty file (over the rows of a run that stopped before its first checkpoint)."""
 
     def __init__(self, path: Path, resume_iteration: int | None = None):
         self.path = Path(path)
@@ -64,7 +65,7 @@ class MetricsLog:
                 if int(r["iteration"]) <= resume_iteration
             ]
             self._write_all(rows)
-        elif not self.path.exists():
+        else:
             self._write_all([])
 
     def _write_all(self, rows: list[dict]) -> None:
