@@ -15,6 +15,8 @@ from lerobot import envs, policies  # noqa: F401  (registers LeRobot's env/polic
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
+from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
 
 OBJECTIVES = ("ppo", "bc_only")
@@ -274,19 +276,23 @@ class FinetunePipelineConfig:
         if policy_path:
             cli_overrides = parser.get_cli_overrides("policy") or []
             local = resolve_policy_path(policy_path)
-            self.policy = PreTrainedConfig.from_pretrained(local, cli_overrides=cli_overrides)
+            self.policy = load_policy_config(local, cli_overrides)
             self.policy.pretrained_path = local
         elif self.resume and self.output_dir is not None:
             last = Path(self.output_dir) / "checkpoints" / "last" / "pretrained_model"
             if last.is_dir():
                 cli_overrides = parser.get_cli_overrides("policy") or []
-                self.policy = PreTrainedConfig.from_pretrained(last, cli_overrides=cli_overrides)
+                self.policy = load_policy_config(last, cli_overrides)
                 self.policy.pretrained_path = last
 
     def validate(self) -> None:
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
-        require_finetune_env(self.env)
+        tasks = require_finetune_env(self.env).task_names()  # an unknown task name fails here
+        if len(tasks) != 1:
+            raise ValueError(
+                f"fine-tuning is per task: --env.task names {len(tasks)} tasks ({tasks}); give one."
+            )
         if self.policy.type != "sodp":
             raise ValueError(
                 f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."
@@ -299,16 +305,35 @@ class FinetunePipelineConfig:
             )
         if self.output_dir is None:
             raise ValueError("Give --output_dir=<run folder>.")
+        planner = f"--policy.path={self.policy.pretrained_path}"
+        check_planner_fits_env(self.policy, self.env, planner)
+        if self.finetune.reg == "pretrain":
+            from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+            spec = self.finetune.pretrain_dataset
+            meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
+            check_planner_fits_dataset(
+                self.policy, meta.features, f"--finetune.pretrain_dataset.root={spec.root}"
+            )
         if self.push_to_hub and not self.repo_id:
             raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
         warning = partial_chain_bc_warning(self.finetune, self.policy.num_inference_steps)
         if warning:
             logger.warning(warning)
         out = Path(self.output_dir)
-        if self.resume:
-            if not (out / "checkpoints" / "last").exists():
+        if self.resume and not (out / "checkpoints" / "last").exists():
+            if not (out / "metrics.csv").is_file() or any((out / "checkpoints").glob("[0-9]*")):
                 raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
-        elif out.exists() and any(out.iterdir()):
+            # A run of ours stopped (or killed) before its first checkpoint: nothing to resume, start over.
+            logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
+            self.resume = False
+            self._restarts_in_place = True  # later validations (every process) accept the folder too
+        elif (
+            not self.resume
+            and not getattr(self, "_restarts_in_place", False)
+            and out.exists()
+            and any(out.iterdir())
+        ):
             raise FileExistsError(
                 f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
                 "or choose a new folder."
