@@ -336,10 +336,9 @@ def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
     bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
-    assert (
-        "| BC only, no PPO (`objective=bc_only`) | no-op (1 of 1 seeds: no success to imitate) | - |" in text
-    )
-    assert f"| {bc:.1f} (BC no-op in 1 of 1 seeds) | {bc:.1f} |" in text
+    no_op_cell = "no-op (1 of 1 finished seed: no success to imitate)"
+    assert f"| BC only, no PPO (`objective=bc_only`) | {no_op_cell} | - |" in text
+    assert f"| {bc:.1f} (BC no-op in 1 of 1 finished seed) | {bc:.1f} |" in text
     assert "**SODP (bc) > BC-only: not measured**" in text
 
 
@@ -357,7 +356,8 @@ def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
     _fabricate_outputs(rp, plan, np.random.default_rng(2), no_op=("ft_reach-v3_multi_bc_only_seed0",))
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     text = rp.write_report(plan, tmp_path, status, elapsed_s=34.5).read_text()
-    assert "no-op (1 of 1 seeds: no success to imitate)" in text and "## Adroit with point clouds" in text
+    assert "no-op (1 of 1 finished seed: no success to imitate)" in text
+    assert "## Adroit with point clouds" in text
     pngs = sorted(png.name for png in tmp_path.glob("learning_curve_*.png"))
     assert pngs
     shutil.rmtree(plan.work)

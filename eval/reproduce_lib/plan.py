@@ -352,6 +352,8 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     multi = plan.planner(all_tasks, MAIN_SELECT, p.pretrain_steps)
     singles = {t: plan.planner((t,), MAIN_SELECT, p.single_task_steps) for t in p.finetune_tasks}
     plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
+    for t, single in singles.items():
+        plan.evaluate(single.step, single.ckpt, (t,), t)
 
     # (4) fine-tuning, main table first: the core variants seed by seed (an interrupted run leaves every
     # variant with the same seeds), each run's evaluation right after it; SAC from scratch; then the
@@ -368,8 +370,6 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
                     plan.evaluate(main_runs[-1], plan.ft_ckpt(main_runs[-1]), (task,), task)
         if group is core:
             _add_sac_baselines(plan)
-    for t, single in singles.items():
-        plan.evaluate(single.step, single.ckpt, (t,), t)
     if p.single_task_finetune:
         for seed in p.seeds_of("single_bc"):
             for t, single in singles.items():

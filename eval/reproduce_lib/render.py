@@ -134,7 +134,8 @@ def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
         for t in tasks:
             cell = fmt_cell(nums.get(t))
             if no_op.get(t):
-                seeds = f"{no_op[t]} of {len(p.seeds)} seeds"
+                count, runs = no_op[t]
+                seeds = f"{count} of {runs} finished seed{'s' if runs > 1 else ''}"
                 cell = (
                     f"no-op ({seeds}: no success to imitate)"
                     if key == "bc_only" and cell == "-"

@@ -24,7 +24,7 @@ from lerobot_sodp.finetune.metrics import read_metrics
 
 RESULTS = "results.json"
 # 2: results.json holds everything the report shows (1, unnumbered: the main table, verdicts and extra data)
-VERSION = 2
+VERSION = 3  # 3: no_op cells are [no-op runs, finished runs]
 STAGES = ("sac", "data", "pretrain", "finetune", "eval")
 
 
@@ -99,13 +99,17 @@ def finetune_numbers(plan: Plan, **meta) -> Numbers:
     return out
 
 
-def no_op_tasks(plan: Plan, variant: str) -> dict[str, int]:
-    """task -> how many finished runs of `variant` (multi-task planner) never applied their regulariser."""
-    out: dict[str, int] = {}
+def no_op_tasks(plan: Plan, variant: str) -> dict[str, list[int]]:
+    """task -> [runs of `variant` (multi-task planner) that never applied their regulariser, finished runs],
+    for the tasks with at least one such run."""
+    counts: dict[str, list[int]] = {}
     for s in plan.find(kind="finetune", planner="multi", variant=variant):
-        if regulariser_updates(plan, s.name) == 0:
-            out[s.meta["task"]] = out.get(s.meta["task"], 0) + 1
-    return out
+        updates = regulariser_updates(plan, s.name)
+        if updates is not None:
+            c = counts.setdefault(s.meta["task"], [0, 0])
+            c[0] += int(updates == 0)
+            c[1] += 1
+    return {t: c for t, c in counts.items() if c[0]}
 
 
 def main_numbers(plan: Plan) -> dict[str, Numbers]:
