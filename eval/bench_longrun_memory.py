@@ -1,0 +1,119 @@
+"""Long-run memory: RSS of the fine-tuner's learner and env workers over a long `lerobot-sodp-finetune` run.
+
+    python eval/bench_longrun_memory.py [--env=toy|metaworld] [--env_steps=500000] [--policy_path=P]
+
+Starts one fine-tune (8 envs, full 500-step episodes, the default recipe; eval and checkpoints as a long
+run makes them) and samples every `--every` seconds the learner's RSS and the summed PSS of its
+descendants (env workers, forkserver) from /proc, with the run's env steps from metrics.csv. Prints the
+samples and, between the first 10% of the run (buffers filling, first evaluation envs) and its last
+iteration (the final save, the workers' shutdown), the growth per 100k env steps of each (least-squares
+slope). `toy` (`sodp_toy_target`, 500-step episodes) isolates our own
+code; `metaworld` adds MuJoCo and Meta-World (reach-v3). The planner is built as in eval/kill_resume.py
+unless `--policy_path` is given (39-d state, 4-d action).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from kill_resume import BIN, ENV, build_planner, descendants
+
+from lerobot_sodp.finetune.metrics import read_metrics
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def pss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except (FileNotFoundError, ProcessLookupError):
+        pass
+    return 0.0
+
+
+def env_steps(out: Path) -> int:
+    path = out / "metrics.csv"
+    try:
+        rows = read_metrics(path, complete_only=True) if path.exists() else []
+    except (OSError, ValueError):
+        return 0
+    return int(rows[-1]["env_steps"]) if rows else 0
+
+
+def slope_per_100k(steps: list[int], values: list[float]) -> float:
+    if len(set(steps)) < 2:
+        return float("nan")
+    return float(np.polyfit(np.asarray(steps, float), np.asarray(values, float), 1)[0]) * 1e5
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", choices=("toy", "metaworld"), default="toy")
+    ap.add_argument("--env_steps", type=int, default=500_000)
+    ap.add_argument("--policy_path", type=Path, default=None)
+    ap.add_argument("--every", type=float, default=5.0, help="seconds between samples")
+    ap.add_argument("--work", type=Path, default=None)
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="longrun_memory_"))
+    work.mkdir(parents=True, exist_ok=True)
+    planner = args.policy_path or build_planner(work)
+    out = work / f"ft_{args.env}"
+    env = (
+        ["--env.type=sodp_toy_target", "--env.episode_length=500", "--env.success_distance=0.3"]
+        if args.env == "toy"
+        else ["--env.type=metaworld_state", "--env.task=reach-v3"]
+    )
+    cmd = [
+        str(BIN / "lerobot-sodp-finetune"), f"--policy.path={planner}", *env, "--policy.device=cpu",
+        f"--finetune.total_env_steps={args.env_steps}", "--finetune.eval_freq=10", "--finetune.save_freq=25",
+        "--finetune.torch_threads=1", f"--output_dir={out}",
+    ]  # fmt: skip
+    print(" ".join(cmd))
+    samples = []
+    with open(work / "finetune.log", "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=ENV)
+        start = time.monotonic()
+        print(f"{'s':>6s} {'env steps':>10s} {'learner RSS MB':>15s} {'workers PSS MB':>15s} {'workers':>8s}")
+        while proc.poll() is None:
+            time.sleep(args.every)
+            try:
+                kids = descendants(proc.pid)
+                learner = rss_mb(proc.pid)
+            except (FileNotFoundError, ProcessLookupError):
+                break
+            workers = sum(pss_mb(k) for k in kids)
+            sample = (time.monotonic() - start, env_steps(out), learner, workers, len(kids))
+            samples.append(sample)
+            print(
+                f"{sample[0]:6.0f} {sample[1]:10d} {sample[2]:15.0f} {sample[3]:15.0f} {sample[4]:8d}",
+                flush=True,
+            )
+    if proc.wait() != 0:
+        raise SystemExit(f"the fine-tune failed (exit {proc.returncode}); see {work / 'finetune.log'}")
+    # after warm-up, and before the last iteration's end (the final save and the shutdown of the workers)
+    late = [s for s in samples if 0.1 * args.env_steps <= s[1] < args.env_steps and s[2] > 0]
+    steps = [s[1] for s in late]
+    learner_slope = slope_per_100k(steps, [s[2] for s in late])
+    workers_slope = slope_per_100k(steps, [s[3] for s in late])
+    print(
+        f"\nafter the first 10% ({len(late)} samples): learner RSS {late[0][2]:.0f} -> {late[-1][2]:.0f} MB, "
+        f"{learner_slope:+.1f} MB per 100k env steps; workers PSS {late[0][3]:.0f} -> {late[-1][3]:.0f} MB, "
+        f"{workers_slope:+.1f} MB per 100k env steps"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
