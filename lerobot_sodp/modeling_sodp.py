@@ -200,7 +200,7 @@ class SODPPolicy(PreTrainedPolicy):
         if config is not None and os.path.isdir(pretrained_name_or_path) and stored.is_file():
             saved = json.loads(stored.read_text())
             trained = {**saved.get("input_features", {}), **saved.get("output_features", {})}
-            wanted = {k: v for k, v in trained.items() if k in (*planner_features(config), ACTION)}
+            wanted = {k: v for k, v in trained.items() if k in planner_features(config)}
             given = {**(config.input_features or {}), **(config.output_features or {})}
             problems = feature_mismatches(wanted, given)
             if problems:
