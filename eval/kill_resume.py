@@ -9,8 +9,9 @@
    checkpoint (or there is none yet), the env workers are gone within 5 s. At the end: no metrics row lost
    or repeated (iterations 0..N once each), the final evaluation success against the reference's.
    Each kill is labelled with what the run was doing (`checkpoint` if a `.tmp` checkpoint folder existed,
-   else `rollout`/`evaluation` if env workers were using the CPU, `update` if only the learner was,
-   `startup` before the first metrics row), sampled from /proc over the 0.1 s before the kill.
+   else `env steps` if env workers were using the CPU (rollout or evaluation), `learner busy` if only the
+   learner was (sampling chunks or updating), `startup` before the first metrics row), sampled from /proc
+   over the 0.1 s before the kill; every third kill waits for a checkpoint write and lands inside it.
 2. `lerobot-sodp-convert` and 3. `lerobot-sodp-collect --behavior=random`: killed at random moments; after
    each kill nothing is at `--root` (or a whole dataset, if the command had finished); the same command
    then succeeds without `--overwrite`, and the output folder holds the dataset and nothing else.
@@ -145,10 +146,10 @@ def finetune_cmd(planner: Path, out: Path, seed: int, resume: bool = False) -> l
         str(BIN / "lerobot-sodp-finetune"),
         f"--policy.path={planner}",
         "--env.type=sodp_toy_target",
-        "--env.success_distance=0.3",  # tighter than the default 0.5, so that success is not 1 at once
+        "--env.success_distance=0.15",  # tighter than the default 0.5, so that success is not 1 at once
         "--policy.device=cpu",
         "--finetune.n_envs=4",
-        "--finetune.total_env_steps=1500",
+        "--finetune.total_env_steps=10000",
         "--finetune.eval_freq=3",
         "--finetune.n_eval_episodes=8",
         "--finetune.save_freq=1",
@@ -172,14 +173,16 @@ def checkpoint_state(out: Path) -> str:
     return "complete" if not missing else f"incomplete ({missing})"
 
 
-def has_partial_checkpoint(out: Path) -> bool:
+def partial_checkpoints(out: Path) -> set[str]:
+    """The `.<step>.tmp` checkpoint folders now (a save in progress, or what a killed save left)."""
     folder = out / "checkpoints"
-    return folder.exists() and any(folder.glob(".*.tmp"))
+    return {p.name for p in folder.glob(".*.tmp")} if folder.exists() else set()
 
 
-def phase_of(pid: int, out: Path, started: float) -> str:
-    """What the fine-tuner is doing, from the 0.1 s before the kill (see the module docstring)."""
-    if has_partial_checkpoint(out):
+def phase_of(pid: int, out: Path, started: float, stale: set[str]) -> str:
+    """What the fine-tuner is doing, from the 0.1 s before the kill (see the module docstring); `stale`:
+    the partial checkpoints a previous kill left (the next save removes them)."""
+    if partial_checkpoints(out) - stale:
         return "checkpoint"
     kids = descendants(pid)
     metrics = out / "metrics.csv"
@@ -187,12 +190,12 @@ def phase_of(pid: int, out: Path, started: float) -> str:
         return "startup"
     before = {p: cpu_ticks(p) for p in [pid, *kids]}
     time.sleep(0.1)
-    if has_partial_checkpoint(out):
+    if partial_checkpoints(out) - stale:
         return "checkpoint"
     busy = {p: cpu_ticks(p) - t for p, t in before.items()}
     if sum(v for p, v in busy.items() if p != pid) >= 2:  # >= 20 ms of env-worker CPU in 0.1 s
         return "env steps"
-    return "update" if busy[pid] >= 2 else "idle"
+    return "learner busy" if busy[pid] >= 2 else "idle"
 
 
 def metrics_rows(out: Path) -> list[dict]:
@@ -239,11 +242,12 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
         # every third kill waits for a checkpoint write (a .tmp folder) and kills inside it; the others
         # kill after a random delay
         at_checkpoint = len(events) % 3 == 2
-        delay = rng.uniform(0.3, 0.6) * ref_s
+        stale = partial_checkpoints(out)
+        delay = rng.uniform(5.0, 5.0 + 0.15 * ref_s)  # start-up is ~5-10 s of it
         deadline = time.monotonic() + (ref_s if at_checkpoint else delay)
         phase = None
         while time.monotonic() < deadline and proc.poll() is None:
-            if at_checkpoint and has_partial_checkpoint(out):
+            if at_checkpoint and partial_checkpoints(out) - stale:
                 phase = "checkpoint"
                 break
             time.sleep(0.002 if at_checkpoint else 0.05)
@@ -251,7 +255,7 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             if proc.returncode != 0:
                 raise SystemExit(f"rerun {attempt} failed with exit {proc.returncode}; see {log}")
             break  # it finished before the kill
-        phase = phase or phase_of(proc.pid, out, started)
+        phase = phase or phase_of(proc.pid, out, started, stale)
         kids = descendants(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()

@@ -77,7 +77,7 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"- Data: SAC (stable-baselines3) for {p.sac_steps:,} env steps per task on "
         f"{', '.join(p.pretrain_tasks)}; pre-training on the first 50% of each buffer (sub-optimal, "
         "no reward, no task id).",
-        f"- Pre-training: `lerobot-sodp-train --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
+        f"- Pre-training: `{p.train_command} --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
         f"multi-task, {p.single_task_steps:,} steps single-task, batch {p.batch_size}.",
         f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
         f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; SAC from scratch gets the same "
@@ -181,8 +181,8 @@ def _costs(r: dict, p: SimpleNamespace) -> list[str]:
         ),
         "",
         f"Up to {p.parallel} fine-tune, SAC or evaluation runs ran side by side (one core each); "
-        "lerobot-sodp-train "
-        f"took {p.train_slots} cores. Wall times are per run, so they include that sharing.",
+        f"{p.train_command} took {p.train_slots} cores. Wall times are per run, so they include that "
+        "sharing.",
         "",
     ]
 
@@ -293,7 +293,7 @@ def _adroit(data: dict, p: SimpleNamespace) -> list[str]:
         "## Adroit with point clouds: SODP vs the pre-trained planner",
         "",
         f"Per task: SAC for {p.adroit_sac_steps:,} steps recording point clouds, the first 30% of its "
-        f"buffer (`{p.adroit_select}`) as pre-training data, {p.adroit_pretrain_steps:,} lerobot-sodp-train "
+        f"buffer (`{p.adroit_select}`) as pre-training data, {p.adroit_pretrain_steps:,} {p.train_command} "
         f"steps of `{p.adroit_config}`, then {p.adroit_ft_env_steps:,} fine-tune env steps per seed.",
         "",
         md_table(["method"] + tasks + ["mean"], rows),
