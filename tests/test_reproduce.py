@@ -393,3 +393,18 @@ def test_core_budget_and_no_back_filling(rp, tmp_path):
     (a0, a1), (b0, b1), (c0, c1) = ([float(x) for x in (times / n).read_text().split()] for n in "abc")
     assert b0 >= a1  # b needs both cores: it starts after a ends
     assert c0 >= b1  # c (one core) could have run beside a, but it does not jump ahead of b
+
+
+def test_metrics_folder_holds_the_reported_runs_only(rp, tmp_path):
+    """A CSV of an earlier run (another variant, an older preset) does not survive the next report."""
+    import numpy as np
+
+    plan = rp.build_plan(rp.PRESETS["smoke"], ("main",), tmp_path / "work")
+    _fabricate_outputs(rp, plan, np.random.default_rng(3))
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics" / "ft_reach-v3_multi_kl_seed7.csv").write_text("iteration\n1\n")
+    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+    kept = sorted(p.stem for p in (tmp_path / "metrics").glob("*.csv"))
+    assert kept == sorted(s.name for s in plan.find(kind="finetune"))
+    assert f"metrics/` ({len(kept)} CSV files" in text

@@ -59,10 +59,12 @@ def plot_curves(results: dict, out_dir: Path) -> list[Path]:
 
 
 def copy_metrics(plan: Plan, names: list[str], out_dir: Path) -> list[Path]:
-    """metrics/<step>.csv for each named fine-tune step (`results.metrics_to_copy`)."""
-    copied = []
-    for name in names:
-        metrics_dir = Path(out_dir) / "metrics"
+    """metrics/<step>.csv for each named fine-tune step (`results.metrics_to_copy`); CSVs of runs that are
+    not in this report (an earlier run's) are removed, so the folder matches the report."""
+    metrics_dir = Path(out_dir) / "metrics"
+    if names:
         metrics_dir.mkdir(exist_ok=True)
-        copied.append(Path(shutil.copyfile(plan.out(name) / "metrics.csv", metrics_dir / f"{name}.csv")))
-    return copied
+    for stale in sorted(metrics_dir.glob("*.csv")) if metrics_dir.exists() else []:
+        if stale.stem not in names:
+            stale.unlink()
+    return [Path(shutil.copyfile(plan.out(n) / "metrics.csv", metrics_dir / f"{n}.csv")) for n in names]

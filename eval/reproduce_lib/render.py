@@ -72,8 +72,13 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"`python eval/reproduce.py --preset={p.name} --tables={','.join(r['tables'])}`.",
         "",
         f"- Machine: {r['machine']}",
-        f"- Wall time of the last invocation: {r['elapsed_s'] / 60:.1f} min; sum of all step wall times "
-        f"(cached steps included): {sum(w or 0 for w in r['wall_s'].values()) / 60:.1f} min",
+        (
+            f"- Wall time of the last invocation: {r['elapsed_s'] / 60:.1f} min"
+            if r["elapsed_s"]
+            else "- Wall time of the last invocation: not recorded (it was interrupted; its steps are cached)"
+        )
+        + f"; sum of all step wall times (cached steps included): "
+        f"{sum(w or 0 for w in r['wall_s'].values()) / 60:.1f} min",
         f"- Data: SAC (stable-baselines3) for {p.sac_steps:,} env steps per task on "
         f"{', '.join(p.pretrain_tasks)}; pre-training on the first 50% of each buffer (sub-optimal, "
         "no reward, no task id).",
