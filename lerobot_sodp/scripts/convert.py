@@ -45,10 +45,11 @@ class ConvertConfig(DatasetOutputConfig):
     # Task name for a single-file input (flat file, sb3 pickle, dp3_zarr); default: the file name
     # without its suffix.
     task: str = ""
-    # Expected observation width (Meta-World: 39); unset = taken from the first episode, then enforced.
+    # Expected observation width (Meta-World: 39); unset = 39 for mtdiff (Meta-World's layout), else taken
+    # from the first episode, then enforced.
     obs_dim: int | None = None
-    # Expected action width (Meta-World: 4, Adroit door 28 / hammer 26 / pen 24); unset = taken from the
-    # first episode, then enforced.
+    # Expected action width (Meta-World: 4, Adroit door 28 / hammer 26 / pen 24); unset = 4 for mtdiff, the
+    # task's width for dp3_zarr Adroit stores, else taken from the first episode, then enforced.
     action_dim: int | None = None
     # dp3_zarr: point-cloud columns to keep, 3 (xyz) or 6 (xyz + rgb).
     point_dim: int = 3

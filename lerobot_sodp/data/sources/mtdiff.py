@@ -72,8 +72,8 @@ def read_mtdiff(cfg) -> Source:
                 raise SourceError(
                     f"{path}: missing key 'terminals' or 'dones'; the file has keys {sorted(shapes)}"
                 )
-            obs_dim = _check_width(shapes, path, "observations", obs_dim)
-            act_dim = _check_width(shapes, path, "actions", act_dim)
+            _check_width(shapes, path, "observations", obs_dim)
+            _check_width(shapes, path, "actions", act_dim)
             if "next_observations" in shapes:
                 _check_width(shapes, path, "next_observations", obs_dim)
             file_has_success = any(k in shapes for k in SUCCESS_KEYS)
@@ -110,14 +110,13 @@ def _first(shapes: dict, keys: tuple[str, ...]) -> str:
     return next(k for k in keys if k in shapes)
 
 
-def _check_width(shapes: dict, path: Path, key: str, width: int | None) -> int:
+def _check_width(shapes: dict, path: Path, key: str, width: int) -> None:
     shape = shapes[key]
-    if len(shape) != 2 or (width is not None and shape[1] != width):
+    if len(shape) != 2 or shape[1] != width:
         raise SourceError(
-            f"{path}: key '{key}' expected shape (T, {width if width else 'D'}), got {shape} (mtdiff is "
+            f"{path}: key '{key}' expected shape (T, {width}), got {shape} (mtdiff is "
             "Meta-World's layout, 39-d state and 4-d action by default; --obs_dim / --action_dim set others)"
         )
-    return shape[1]
 
 
 def _loader(files: list[Path], obs_dim: int, act_dim: int, has_success: bool):
