@@ -47,7 +47,9 @@ def measure(trainer, args) -> tuple[float, float, float, float, int]:
         trainer.rollout()
         st = trainer.storage
         for e in range(st.rewards.shape[1]):
-            trainer.target.add_episode({k: v[:, e] for k, v in st.obs.items()}, st.chains[:, e, -1])
+            trainer.target.add_episode(
+                trainer.tasks[0], {k: v[:, e] for k, v in st.obs.items()}, st.chains[:, e, -1]
+            )
     steps, t_roll, t_upd = 0, 0.0, 0.0
     for _ in range(args.iterations):
         t0 = time.perf_counter()

@@ -156,7 +156,8 @@ def test_cameras_only_is_refused_and_cameras_beside_a_state_are_ignored_with_a_w
     ("task", "message"),
     [
         ("reach-v9", "Unknown Meta-World task 'reach-v9'. Expected one of 'mt10', 'mt50' or:"),
-        ("reach-v3,push-v3", "fine-tuning is per task: --env.task names 2 tasks (['reach-v3', 'push-v3'])"),
+        ("mt10", "--finetune.n_envs=8 must be >= the number of tasks (10: ['reach-v3', 'push-v3',"),
+        ("reach-v3,push-v3,reach-v3", "--env.task names a task more than once"),
     ],
 )
 def test_finetune_task_names_are_checked_at_validation(state_planner, tmp_path, task, message):

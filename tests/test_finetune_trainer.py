@@ -152,7 +152,9 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
         trainer.rollout()
         st = trainer.storage
         if reg == "bc":
-            trainer.target.add_episode({k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1])
+            trainer.target.add_episode(
+                trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
+            )
         if reg == "kl":  # at the start the fine-tuned copy equals the reference: drift it first
             with torch.no_grad():
                 for p in trainer.policy.model.parameters():
@@ -466,7 +468,7 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
             trainer.add_successes(st)
             sizes[until] = len(trainer.target)
             if until:  # the kept pair is chunk 0's, with its own observation window
-                assert torch.equal(trainer.target.chunks[0], st.chains[0, 0, -1])
+                assert torch.equal(trainer.target.buffers["toy"].chunks[0], st.chains[0, 0, -1])
         finally:
             trainer.close()
     assert sizes == {False: 2, True: 1}
@@ -479,7 +481,9 @@ def test_reg_timing_after_takes_the_regulariser_steps_after_the_ppo_epochs(pretr
         try:
             trainer.rollout()
             st = trainer.storage
-            trainer.target.add_episode({k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1])
+            trainer.target.add_episode(
+                trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
+            )
             adv, ret, _ = trainer.advantages(st)
             stats[timing] = trainer.update(st, adv, ret)
         finally:

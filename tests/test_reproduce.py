@@ -24,7 +24,7 @@ def rp():
     return module
 
 
-ALL_TABLES = "main,transfer,forgetting,quality,lambda,adroit"
+ALL_TABLES = "main,transfer,forgetting,quality,lambda,adroit,multitask"
 
 
 @pytest.mark.parametrize("preset", ["smoke", "cpu-small", "gpu"])
@@ -97,6 +97,73 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     assert plan.steps[multi.step].deps == (multi.data_step,)
     assert set(plan.steps[multi.data_step].deps) == {f"sac_{t}_n24000_seed0" for t in p.pretrain_tasks}
     assert plan.steps[multi.step].slots == 2
+
+
+def test_cpu_multitask_plan_one_run_over_four_tasks_beside_per_task_copies(rp, tmp_path):
+    p = rp.PRESETS["cpu-multitask"]
+    assert (
+        rp.main(["--preset=cpu-multitask", "--tables=multitask", "--dry_run", f"--results_dir={tmp_path}"])
+        == 0
+    )
+    with pytest.raises(ValueError, match="pre-trains none"):
+        rp.build_plan(p, ("main", "transfer"), tmp_path / "work")
+    plan = rp.build_plan(p, ("main", "multitask"), tmp_path / "work")
+    assert set(plan.planners) == {"multi"}  # no single-task planners in this preset
+    copies = plan.find(kind="finetune")
+    assert sorted((s.meta["task"], s.meta["seed"]) for s in copies) == sorted(
+        (t, seed) for t in p.finetune_tasks for seed in (0, 1)
+    )
+    runs = plan.find(kind="finetune_multi")
+    assert [s.meta["seed"] for s in runs] == [0, 1]
+    n = len(p.finetune_tasks)
+    for s in runs:
+        assert f"--env.task={','.join(p.finetune_tasks)}" in s.cmd and "--finetune.reg=bc" in s.cmd
+        # the same total budget as the n copies together: n x ft_iterations iterations of n_envs envs
+        (flag,) = [a for a in s.cmd if a.startswith("--finetune.total_env_steps=")]
+        budget = int(flag.split("=")[1])
+        assert (n * p.ft_iterations - 1) * p.n_envs * 500 < budget <= n * p.ft_iterations * p.n_envs * 500
+        assert budget == n * p.ft_env_steps - p.n_envs * 500 // 8
+    held = ("button-press-topdown-v3", "drawer-open-v3")
+    assert rp.build_plan.__globals__["heldout_tasks"](p) == held
+    # the one planner is scored on the fine-tune tasks and the held-out ones, each copy on the held-out too
+    for s in runs:
+        assert {e.meta["tasks"] for e in plan.find(kind="eval", model=s.name)} == {p.finetune_tasks, held}
+    for s in copies:
+        assert {e.meta["tasks"] for e in plan.find(kind="eval", model=s.name)} == {(s.meta["task"],), held}
+    with pytest.raises(ValueError, match="single_task_finetune needs single_task_planners"):
+        type(p)(single_task_finetune=True)
+
+
+def test_multitask_report_from_finished_steps(rp, tmp_path):
+    import numpy as np
+
+    p = rp.PRESETS["cpu-multitask"]
+    plan = rp.build_plan(p, ("main", "multitask"), tmp_path / "work")
+    written = _fabricate_outputs(rp, plan, np.random.default_rng(3))
+    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = rp.write_report(plan, tmp_path, status, elapsed_s=5.0).read_text()
+    assert "## One planner fine-tuned on several tasks at once vs per-task copies" in text
+    tasks, held = list(p.finetune_tasks), ["button-press-topdown-v3", "drawer-open-v3"]
+    runs = [s.name for s in plan.find(kind="finetune_multi")]
+    one = {t: [written[f"eval_{r}__ft"][t]["pc_success"] for r in runs] for t in tasks}
+    copies = {
+        t: [written[f"eval_ft_{t}_multi_bc_seed{k}__{t}"][t]["pc_success"] for k in (0, 1)] for t in tasks
+    }
+    fmt = lambda v: f"{np.mean(v):.1f} ± {np.std(v, ddof=1):.1f}"  # noqa: E731
+    one_row = " | ".join(fmt(one[t]) for t in tasks)
+    assert f"(`--env.task={','.join(tasks)}`, 208,000 env steps) | {one_row} |" in text
+    copies_row = " | ".join(fmt(copies[t]) for t in tasks)
+    assert f"| 4 per-task copies (`reg=bc`, 52,000 env steps each) | {copies_row} |" in text
+    diff = np.mean([np.mean(one[t]) - np.mean(copies[t]) for t in tasks])
+    assert f"({diff:+.1f} points on the mean over 4 task(s);" in text
+    held_one = [np.mean([written[f"eval_{r}__heldout"][t]["pc_success"] for t in held]) for r in runs]
+    assert f"| one multi-task planner (mean over seeds) | {fmt(held_one)} |" in text
+    assert "**one multi-task planner > per-task copies: " in text
+    assert (tmp_path / "learning_curve_multitask.png").stat().st_size > 1000
+    assert (tmp_path / "metrics" / f"{runs[0]}.csv").exists()
+    curves = rp.read_results(tmp_path)["extra"]["multitask"]["curves"]
+    # the one run's curve is per task, against env steps per task (its total / 4)
+    assert curves["reach-v3"][0] == [[1000.0, 25.0], [2000.0, 50.0], [3000.0, 75.0]]
 
 
 def test_presets_validate_and_match_the_project(rp):
@@ -251,7 +318,7 @@ def _fabricate_outputs(rp, plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
     `no_op` never applied their regulariser."""
     import numpy as np
 
-    from lerobot_sodp.finetune.metrics import MetricsLog
+    from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns
 
     written = {}
     for s in plan.steps.values():
@@ -275,6 +342,14 @@ def _fabricate_outputs(rp, plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
             groups = {t: {"pc_success": float(rng.integers(0, 101))} for t in s.meta["tasks"]}
             (folder / "out" / "eval_info.json").write_text(json.dumps({"per_group": groups}))
             written[s.name] = groups
+        elif kind == "finetune_multi":
+            tasks = list(s.meta["tasks"])
+            columns = per_task_columns(tasks)  # none for one task
+            log = MetricsLog(folder / "out" / "metrics.csv", extra_columns=columns)
+            for it in range(1, 4):
+                per_task = {f"eval_success_rate/{t}": it / 4 for t in tasks if columns}
+                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it * len(tasks),
+                            "eval_success_rate": 0.5, "reg_updates": 4, **per_task})  # fmt: skip
         elif kind == "finetune":
             log = MetricsLog(folder / "out" / "metrics.csv")
             reg_updates = 0 if s.name in no_op else 4

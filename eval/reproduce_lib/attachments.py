@@ -58,6 +58,42 @@ def plot_curves(results: dict, out_dir: Path) -> list[Path]:
     return paths
 
 
+def plot_multitask(results: dict, out_dir: Path) -> Path | None:
+    """learning_curve_multitask.png: each task's eval success in the one multi-task run vs its per-task copy,
+    against env steps per task, mean over seeds."""
+    data = results["extra"].get("multitask")
+    if not data or not any(c for curves in data["curves"].values() for c in curves):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for task in data["tasks"]:
+        color = None
+        for key, style, what in (("copy_curves", "o-", "per-task copy"), ("curves", "s--", "one planner")):
+            curves = [c for c in data[key][task] if c]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            xs = np.mean([[x for x, _ in c[:n]] for c in curves], axis=0)
+            ys = np.mean([[y for _, y in c[:n]] for c in curves], axis=0)
+            line = ax.plot(xs, ys, style, color=color, label=f"{task}: {what}", alpha=0.85)[0]
+            color = line.get_color()
+    ax.set_xlabel("fine-tune environment steps per task")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title("one multi-task fine-tune vs per-task copies (deterministic DDIM evaluation)")
+    fig.tight_layout()
+    path = Path(out_dir) / "learning_curve_multitask.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def copy_metrics(plan: Plan, names: list[str], out_dir: Path) -> list[Path]:
     """metrics/<step>.csv for each named fine-tune step (`results.metrics_to_copy`); CSVs of runs that are
     not in this report (an earlier run's) are removed, so the folder matches the report."""

@@ -13,12 +13,12 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from reproduce_lib.presets import CORE_VARIANTS, VARIANTS, Preset
+from reproduce_lib.presets import CORE_VARIANTS, EPISODE_LENGTH, VARIANTS, Preset
 from reproduce_lib.steps import Step, step_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
-TABLES = ("main", "transfer", "forgetting", "quality", "lambda", "adroit")
+TABLES = ("main", "transfer", "forgetting", "quality", "lambda", "adroit", "multitask")
 MAIN_SELECT = "first:0.5"
 NEAR_OPTIMAL = "last:0.5"
 # SODP.md §1: on Adroit the planner pre-trains on the first 30% of an RL agent's experience per task.
@@ -265,6 +265,34 @@ class Plan:
         }
         return self.add(Step(name, cmd, deps=deps, env=self.env(), meta=meta))
 
+    def finetune_multi(self, planner: Planner, tasks: tuple[str, ...], seed: int) -> str:
+        """One SODP (`reg=bc`) run over all `tasks` at once, with the env-step budget of len(tasks) per-task
+        runs (the same number of iterations per task; each iteration gives every task n_envs / len(tasks)
+        envs)."""
+        p = self.preset
+        name = f"ftmt_{'+'.join(tasks)}_{planner.label}_bc_seed{seed}"
+        budget = len(tasks) * p.ft_env_steps - p.n_envs * EPISODE_LENGTH // 8  # see ft_total_env_steps_flag
+        flags = [f"--finetune.n_init_episodes={p.ft_n_init_episodes}"] if p.ft_n_init_episodes else []
+        cmd = [
+            str(BIN / "lerobot-sodp-finetune"),
+            f"--policy.path={planner.ckpt}",
+            f"--env.type={planner.env_type}",
+            f"--env.task={','.join(tasks)}",
+            f"--finetune.n_envs={p.n_envs}",
+            f"--finetune.total_env_steps={budget}",
+            "--finetune.reg=bc",
+            *flags,
+            f"--finetune.n_eval_episodes={p.ft_eval_episodes}",
+            f"--finetune.eval_freq={p.ft_eval_freq * len(tasks)}",
+            f"--finetune.torch_threads={p.torch_threads}",
+            f"--policy.device={p.device}",
+            f"--seed={seed}",
+            f"--output_dir={self.out(name)}",
+            *p.extra_finetune_args,
+        ]
+        meta = {"kind": "finetune_multi", "tasks": tasks, "planner": planner.label, "seed": seed}
+        return self.add(Step(name, cmd, deps=(planner.step,), env=self.env(), meta=meta))
+
     def ft_ckpt(self, name: str) -> Path:
         return self.out(name) / "checkpoints" / "last" / "pretrained_model"
 
@@ -332,6 +360,11 @@ def _add_sac_baselines(plan: Plan) -> None:
             plan.evaluate_sac(plan.sac(task, plan.preset.ft_env_steps, seed), task)
 
 
+def heldout_tasks(preset: Preset) -> tuple[str, ...]:
+    """Pre-training tasks that are not fine-tuned on: where forgetting is measured."""
+    return tuple(t for t in preset.pretrain_tasks if t not in preset.finetune_tasks)
+
+
 def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     """All steps of the requested tables, in priority order (data, pre-training, fine-tuning, evaluation)."""
     unknown = [t for t in tables if t not in TABLES]
@@ -346,11 +379,15 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
         plan.sac(t, p.sac_steps, p.collect_seed)
     plan.dataset(all_tasks, MAIN_SELECT)
     plan.dataset(all_tasks, NEAR_OPTIMAL)
-    for t in p.finetune_tasks:
+    for t in p.finetune_tasks if p.single_task_planners else ():
         plan.dataset((t,), MAIN_SELECT)
     # (3) pre-training: multi-task first (the critical path), then single-task
     multi = plan.planner(all_tasks, MAIN_SELECT, p.pretrain_steps)
-    singles = {t: plan.planner((t,), MAIN_SELECT, p.single_task_steps) for t in p.finetune_tasks}
+    singles = {
+        t: plan.planner((t,), MAIN_SELECT, p.single_task_steps)
+        for t in p.finetune_tasks
+        if p.single_task_planners
+    }
     plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
     for t, single in singles.items():
         plan.evaluate(single.step, single.ckpt, (t,), t)
@@ -389,6 +426,11 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
                 for task in p.finetune_tasks:
                     plan.finetune(planner, task, "bc", seed)
     if "transfer" in tables:
+        if not singles:
+            raise ValueError(
+                f"--tables=transfer compares with a single-task planner; preset {p.name} pre-trains none "
+                "(single_task_planners=False)"
+            )
         source = singles[p.finetune_tasks[0]]
         for planner in (multi, source):
             plan.evaluate(planner.step, planner.ckpt, tuple(p.transfer_tasks), "transfer")
@@ -405,6 +447,16 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     for s in plan.find(kind="finetune"):
         task = s.meta["task"]
         plan.evaluate(s.name, plan.ft_ckpt(s.name), (task,), task, env_type=s.meta["env_type"])
+    if "multitask" in tables:
+        held_out = heldout_tasks(p)
+        for seed in p.seeds:
+            run = plan.finetune_multi(multi, tuple(p.finetune_tasks), seed)
+            plan.evaluate(run, plan.ft_ckpt(run), tuple(p.finetune_tasks), "ft")
+            if held_out:
+                plan.evaluate(run, plan.ft_ckpt(run), held_out, "heldout")
+        for s in plan.find(kind="finetune", planner="multi", variant="bc"):
+            if held_out and s.meta["task"] in p.finetune_tasks:
+                plan.evaluate(s.name, plan.ft_ckpt(s.name), held_out, "heldout")
     if "forgetting" in tables:
         for name in main_runs:
             others = tuple(t for t in all_tasks if t != plan.steps[name].meta["task"])

@@ -52,6 +52,8 @@ class Preset:
     ablation_seeds: tuple[int, ...] | None = None
     # Fine-tune variants of the main table (keys of VARIANTS).
     variants: tuple[str, ...] = tuple(VARIANTS)
+    # Pre-train a single-task planner per fine-tune task (the main table's single-task rows).
+    single_task_planners: bool = True
     # Also fine-tune (reg=bc) each single-task planner on its task: multi- vs single-task after fine-tuning.
     single_task_finetune: bool = True
     # Seed of the SAC runs that make the data (a baseline run with the same seed and budget is the same run).
@@ -105,6 +107,8 @@ class Preset:
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
             raise ValueError(f"preset {self.name}: unknown variants {unknown}; known: {sorted(VARIANTS)}")
+        if self.single_task_finetune and not self.single_task_planners:
+            raise ValueError(f"preset {self.name}: single_task_finetune needs single_task_planners")
         seen = [t for t in self.transfer_tasks if t in self.pretrain_tasks]
         if seen:
             raise ValueError(f"preset {self.name}: transfer tasks {seen} are pre-training tasks (not unseen)")
@@ -200,6 +204,36 @@ class CpuSmall(Preset):
 
 
 @dataclass(frozen=True)
+class CpuMultitask(Preset):
+    """One planner fine-tuned on 4 tasks at once vs 4 per-task copies (the `multitask` table), 2 seeds.
+
+    Six Meta-World tasks are pre-training data (24k SAC steps each, first 50%, as cpu-small); reach,
+    drawer-close, window-close and window-open are fine-tuned; button-press-topdown and drawer-open are held
+    out to measure forgetting. Each per-task copy gets 13 iterations x 8 envs x 500 = 52k env steps; the
+    multi-task run gets the same total (4 x 52k = 208k, 52 iterations, 2 envs per task per iteration). Only
+    `reg=bc` runs (the main table is the per-task copies); no single-task planners, no SAC baseline.
+    About 2 hours on 2 cores."""
+
+    name: str = "cpu-multitask"
+    pretrain_tasks: tuple[str, ...] = (
+        "reach-v3", "drawer-close-v3", "window-close-v3", "window-open-v3", "button-press-topdown-v3",
+        "drawer-open-v3",
+    )  # fmt: skip
+    finetune_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3", "window-close-v3", "window-open-v3")
+    sac_steps: int = 24_000
+    pretrain_steps: int = 5000
+    single_task_steps: int = 2500
+    ft_iterations: int = 13
+    seeds: tuple[int, ...] = (0, 1)
+    sac_baseline_seeds: tuple[int, ...] | None = ()
+    variants: tuple[str, ...] = ("bc",)
+    single_task_planners: bool = False
+    single_task_finetune: bool = False
+    ft_eval_freq: int = 4
+    transfer_tasks: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Gpu(Preset):
     """Documented larger preset for one GPU and >= 16 CPU cores (not run on the CPU dev machine).
 
@@ -236,4 +270,4 @@ class Gpu(Preset):
     adroit_ft_env_steps: int = 100_000
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), Gpu())}
+PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), Gpu())}

@@ -308,6 +308,67 @@ def _adroit(data: dict, p: SimpleNamespace) -> list[str]:
     ]
 
 
+def _multitask(data: dict, p: SimpleNamespace) -> list[str]:
+    tasks, held = data["tasks"], data["heldout"]
+    n = len(tasks)
+    pre = {t: [v] for t, v in data["pretrained"].items() if v is not None}
+    rows = [
+        [NAMES["pretrained_multi"], *(fmt_cell(pre.get(t)) for t in tasks), _mean_over_tasks(pre, tasks)],
+        [f"{n} per-task copies (`reg=bc`, {p.ft_env_steps:,} env steps each)",
+         *(fmt_cell(data["copies"].get(t)) for t in tasks), _mean_over_tasks(data["copies"], tasks)],
+        [f"one planner on all {n} tasks (`--env.task={','.join(tasks)}`, {n * p.ft_env_steps:,} env steps)",
+         *(fmt_cell(data["one"].get(t)) for t in tasks), _mean_over_tasks(data["one"], tasks)],
+    ]  # fmt: skip
+    lines = [
+        "## One planner fine-tuned on several tasks at once vs per-task copies",
+        "",
+        f"Success (%) from lerobot-eval ({p.eval_episodes} episodes per task) after fine-tuning the "
+        f"multi-task planner: a separate copy per task, or one run over all {n} tasks with the same total "
+        f"env-step budget ({p.ft_iterations * n} iterations of {p.n_envs} envs, each task on "
+        f"{p.n_envs // n} of them per iteration; per-task target buffers, advantages standardised per "
+        "task, no task id). "
+        f"Mean ± std over seeds {', '.join(map(str, p.seeds))}.",
+        "",
+        md_table(["model", *tasks, "mean"], rows),
+        "",
+    ]
+    within = data.get("within_5")
+    if within:
+        verdict = "holds" if within["holds"] else "does not hold"
+        lines += [
+            f"- **Goal: the one planner within {within['margin']:g} points of the copies' mean, or above: "
+            f"{verdict}** ({within['diff']:+.1f} points on the mean over {len(within['tasks'])} task(s); "
+            f"2 standard errors = {within['two_se']:.1f} points).",
+        ]
+    lines += [f"- {data['verdict']['text']}", ""]
+    walls = data["wall_s"]
+    if walls["one"] and walls["copies"]:
+        lines += [
+            f"Wall time per seed: one multi-task run {np.mean(walls['one']) / 60:.1f} min; {n} per-task runs "
+            f"{n * np.mean(walls['copies']) / 60:.1f} min together (runs two at a time on 2 cores).",
+            "",
+        ]
+    if held:
+        f = data["forgetting"]
+        before = [v for v in f["pretrained"].values() if v is not None]
+        copies = [v for vals in f["copies"].values() for v in vals]
+        before_cell = f"{np.mean(before):.1f}" if len(before) == len(held) else "-"
+        rows = [
+            ["pre-trained (before fine-tuning)", before_cell],
+            [f"per-task copies (mean over the {n} copies and seeds)", fmt_cell(copies)],
+            ["one multi-task planner (mean over seeds)", fmt_cell(f["one"])],
+        ]  # fmt: skip
+        lines += [
+            f"Forgetting: mean success (%) on the held-out pre-training tasks ({', '.join(held)}), which no "
+            "run fine-tunes on:",
+            "",
+            md_table(["model", "held-out tasks"], rows),
+            "",
+        ]
+    lines += ["![learning_curve_multitask](learning_curve_multitask.png)", ""]
+    return lines
+
+
 # in the report's order
 EXTRA_SECTIONS = {
     "forgetting": _forgetting,
@@ -315,6 +376,7 @@ EXTRA_SECTIONS = {
     "lambda": _lambda,
     "transfer": _transfer,
     "adroit": _adroit,
+    "multitask": _multitask,
 }
 
 

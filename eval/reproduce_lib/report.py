@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from reproduce_lib.attachments import copy_metrics, plot_curves
+from reproduce_lib.attachments import copy_metrics, plot_curves, plot_multitask
 from reproduce_lib.plan import Plan
 from reproduce_lib.render import render_report
 from reproduce_lib.results import collect_results, read_results, write_results
@@ -34,6 +34,7 @@ def rewrite_report(results_dir: Path) -> Path:
 
 def _render(results: dict, results_dir: Path) -> Path:
     plot_curves(results, results_dir)
+    plot_multitask(results, results_dir)
     report = results_dir / REPORT
     report.write_text(render_report(results))
     return report

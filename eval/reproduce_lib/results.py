@@ -16,16 +16,25 @@ import platform
 from pathlib import Path
 
 import numpy as np
-from reproduce_lib.plan import ADROIT_CONFIG, ADROIT_SELECT, MAIN_SELECT, NEAR_OPTIMAL, REPO_ROOT, Plan, _lam
+from reproduce_lib.plan import (
+    ADROIT_CONFIG,
+    ADROIT_SELECT,
+    MAIN_SELECT,
+    NEAR_OPTIMAL,
+    REPO_ROOT,
+    Plan,
+    _lam,
+    heldout_tasks,
+)
 from reproduce_lib.steps import read_done
-from reproduce_lib.verdicts import Numbers, compare, ordering_verdicts
+from reproduce_lib.verdicts import Numbers, compare, mean_std, ordering_verdicts, se_of_mean
 
 from lerobot_sodp.finetune.metrics import read_metrics
 
 RESULTS = "results.json"
 # 2: results.json holds everything the report shows (1, unnumbered: the main table, verdicts and extra data)
 VERSION = 3  # 3: no_op cells are [no-op runs, finished runs]
-STAGES = ("sac", "data", "pretrain", "finetune", "eval")
+STAGES = ("sac", "data", "pretrain", "finetune", "finetune_multi", "eval")
 
 
 # ---------------------------------------------------------------- reading step outputs
@@ -247,8 +256,9 @@ def _stages(plan: Plan) -> list[dict]:
 
 
 def metrics_to_copy(plan: Plan) -> list[str]:
-    """Fine-tune steps whose metrics.csv is copied beside the report."""
-    return [s.name for s in plan.find(kind="finetune") if _metrics_csv(plan, s.name) is not None]
+    """Fine-tune steps (single- and multi-task) whose metrics.csv is copied beside the report."""
+    runs = [*plan.find(kind="finetune"), *plan.find(kind="finetune_multi")]
+    return [s.name for s in runs if _metrics_csv(plan, s.name) is not None]
 
 
 # ---------------------------------------------------------------- optional tables
@@ -268,6 +278,83 @@ def _forgetting(plan: Plan) -> dict:
                     per_seed.append(float(np.mean(vals)))
             data[task][variant] = per_seed
     return data
+
+
+def _multitask(plan: Plan) -> dict:
+    """One planner fine-tuned on all fine-tune tasks at once vs a per-task copy each (same env steps per
+    task, same seeds), on the fine-tune tasks and on the held-out pre-training tasks (forgetting)."""
+    p = plan.preset
+    tasks, held = list(p.finetune_tasks), list(heldout_tasks(p))
+    multi = plan.planners["multi"]
+    copies = {t: v for t, v in finetune_numbers(plan, planner="multi", variant="bc").items() if t in tasks}
+    runs = plan.find(kind="finetune_multi")
+    one: Numbers = {}
+    for s in runs:
+        for t in tasks:
+            v = plan.success(s.name, t)
+            if v is not None:
+                one.setdefault(t, []).append(v)
+
+    def held_mean(step: str) -> float | None:
+        vals = [plan.success(step, t) for t in held]
+        return float(np.mean(vals)) if held and all(v is not None for v in vals) else None
+
+    pretrained_held = {t: plan.success(multi.step, t) for t in held}
+    copies_held: dict[str, list[float]] = {}  # fine-tuned-on task -> per seed, mean over held-out tasks
+    for s in plan.find(kind="finetune", planner="multi", variant="bc"):
+        if s.meta["task"] in tasks and (v := held_mean(s.name)) is not None:
+            copies_held.setdefault(s.meta["task"], []).append(v)
+    one_held = [v for s in runs if (v := held_mean(s.name)) is not None]
+    walls = {
+        "one": [w for s in runs if (w := _wall(plan, s.name))],
+        "copies": [
+            w for s in plan.find(kind="finetune", planner="multi", variant="bc") if (w := _wall(plan, s.name))
+        ],
+    }
+    return {
+        "tasks": tasks,
+        "heldout": held,
+        "pretrained": {t: plan.success(multi.step, t) for t in tasks},
+        "copies": copies,
+        "one": one,
+        "verdict": compare(
+            "one multi-task planner > per-task copies", one, copies, p.eval_episodes
+        ).to_json(),
+        "within_5": _within(one, copies, p.eval_episodes, 5.0),
+        "forgetting": {"pretrained": pretrained_held, "copies": copies_held, "one": one_held},
+        "wall_s": walls,
+        "curves": {
+            t: [_task_curve(plan, s.name, t, len(tasks)) for s in runs if _metrics_csv(plan, s.name)]
+            for t in tasks
+        },
+        "copy_curves": {
+            t: [
+                eval_curve(read_metrics(path))
+                for s in plan.find(kind="finetune", planner="multi", variant="bc", task=t)
+                if (path := _metrics_csv(plan, s.name)) is not None
+            ]
+            for t in tasks
+        },
+    }
+
+
+def _within(one: Numbers, copies: Numbers, n_episodes: int, margin: float) -> dict | None:
+    """Mean-over-tasks difference (one - copies) with its 2-standard-error bound, and whether the goal
+    "within `margin` points or above" holds at the measured mean."""
+    both = [t for t in copies if one.get(t) and copies.get(t)]
+    if not both:
+        return None
+    diff = float(np.mean([mean_std(one[t])[0] - mean_std(copies[t])[0] for t in both]))
+    se = float(np.sqrt(sum(se_of_mean(one[t], n_episodes) ** 2 + se_of_mean(copies[t], n_episodes) ** 2
+                           for t in both)) / len(both))  # fmt: skip
+    return {"tasks": both, "diff": diff, "two_se": 2 * se, "margin": margin, "holds": diff >= -margin}
+
+
+def _task_curve(plan: Plan, name: str, task: str, n_tasks: int) -> list[tuple[float, float]]:
+    """(env steps per task, eval success in %) of one task in a multi-task run's metrics.csv."""
+    column = f"eval_success_rate/{task}" if n_tasks > 1 else "eval_success_rate"  # one task: no own column
+    rows = read_metrics(plan.out(name) / "metrics.csv")
+    return [(float(r["env_steps"]) / n_tasks, 100.0 * float(r[column])) for r in rows if r.get(column)]
 
 
 def _quality(plan: Plan) -> dict:
@@ -340,6 +427,7 @@ EXTRA_TABLES = {
     "lambda": _lambda,
     "transfer": _transfer,
     "adroit": _adroit,
+    "multitask": _multitask,
 }
 
 

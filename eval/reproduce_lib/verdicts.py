@@ -30,7 +30,7 @@ def mean_std(values: list[float]) -> tuple[float, float | None]:
     return float(arr.mean()), (float(arr.std(ddof=1)) if len(arr) > 1 else None)
 
 
-def _se_of_mean(values: list[float], n_episodes: int) -> float:
+def se_of_mean(values: list[float], n_episodes: int) -> float:
     """Standard error (points) of a task's mean success: the larger of the seed spread's and the binomial one
     over all evaluation episodes, the latter with (successes + 1) / (episodes + 2) so that 0% and 100% still
     carry the uncertainty of a finite evaluation."""
@@ -64,7 +64,7 @@ class Verdict:
 
 def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episodes: int) -> Verdict:
     """Does `better` beat `worse` on the mean over the tasks both have? Per task too, with a noise check:
-    the difference counts as within noise when it is at most 2 standard errors (see _se_of_mean). A tie
+    the difference counts as within noise when it is at most 2 standard errors (see se_of_mean). A tie
     does not hold."""
     tasks = [t for t in (better or {}) if (worse or {}).get(t) and better.get(t)]
     if not tasks:
@@ -73,7 +73,7 @@ def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episode
     b = [mean_std(worse[t])[0] for t in tasks]
     diff = float(np.mean(a) - np.mean(b))
     se = math.sqrt(
-        sum(_se_of_mean(better[t], n_episodes) ** 2 + _se_of_mean(worse[t], n_episodes) ** 2 for t in tasks)
+        sum(se_of_mean(better[t], n_episodes) ** 2 + se_of_mean(worse[t], n_episodes) ** 2 for t in tasks)
     ) / len(tasks)
     noisy = abs(diff) <= 2 * se
     holds = diff > 0

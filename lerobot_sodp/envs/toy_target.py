@@ -3,6 +3,7 @@
 Reward = minus the distance of the action to a hidden target; a step succeeds when that distance is below
 `success_distance`. Observations are Gaussian noise (`agent_pos`), so only the action matters. `crash_at_step`
 makes a worker process die once (guarded by `crash_marker`), to test that crashed workers are restarted.
+Several tasks (`--env.task=toy@0.5,toy@-0.5`) differ in their target: `<label>@<target>` sets it.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def _make_toy(kwargs: dict) -> ToyTargetEnv:
 @EnvConfig.register_subclass("sodp_toy_target")
 @dataclass
 class ToyTargetEnvConfig(FinetuneEnvConfig):
-    # Only one task; the name is a label.
+    # A label, or a comma list of them for multi-task runs; `<label>@<x>` gives that task the target x.
     task: str = "toy"
     fps: int = 10
     # Observation and action sizes (match the pre-trained checkpoint).
@@ -128,7 +129,14 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
         }
 
     def task_names(self) -> list[str]:
-        return [self.task]
+        names = [t.strip() for t in self.task.split(",") if t.strip()]
+        for name in names:
+            if "@" in name:
+                try:
+                    float(name.split("@", 1)[1])
+                except ValueError:
+                    raise ValueError(f"--env.task: '{name}' is not <label>@<target number>") from None
+        return names
 
     def make_single_env(
         self, task: str | None = None, *, terminate_on_success: bool | None = None
@@ -136,4 +144,6 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
         kwargs = self.gym_kwargs
         if terminate_on_success is not None:
             kwargs["terminate_on_success"] = terminate_on_success
+        if task is not None and "@" in task:
+            kwargs["target"] = float(task.split("@", 1)[1])
         return ToyTargetEnv(**kwargs)

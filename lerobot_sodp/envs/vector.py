@@ -68,12 +68,18 @@ def preload_in_forkserver(modules: Sequence[str]) -> None:
 
 
 def make_vector_env(
-    make_one: Callable[[], gym.Env], n_envs: int, use_async: bool, preload: Sequence[str] = ()
+    make_one: Callable[[], gym.Env] | Sequence[Callable[[], gym.Env]],
+    n_envs: int,
+    use_async: bool,
+    preload: Sequence[str] = (),
 ) -> gym.vector.VectorEnv:
-    """`preload`: modules the workers need (see `preload_in_forkserver`)."""
+    """`make_one`: one factory for every env, or one per env (multi-task fine-tuning gives each env its
+    task). `preload`: modules the workers need (see `preload_in_forkserver`)."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    fns = [make_one for _ in range(n_envs)]
+    fns = list(make_one) if isinstance(make_one, Sequence) else [make_one] * n_envs
+    if len(fns) != n_envs:
+        raise ValueError(f"{len(fns)} env factories for n_envs={n_envs}")
     if use_async:  # also for one env: its worker process keeps a crash out of the caller
         preload_in_forkserver(preload)
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP, context="forkserver")

@@ -92,3 +92,73 @@ def episode_segments(dones: Tensor, chunk_success: Tensor) -> list[tuple[int, in
                 out.append((e, start, t + 1, success, bool(dones[t, e])))
                 start = t + 1
     return out
+
+
+class TaskTargetBuffers:
+    """One FIFO `TargetBuffer` per task, sampled evenly over the tasks that hold any pairs.
+
+    Multi-task fine-tuning keeps the buffers apart so that an easy task's many successes do not push a hard
+    task's few out of a shared FIFO, and so that BC sees every task that has succeeded in equal share. Each
+    task's buffer has the full `capacity` (--finetune.target_size is per task). With one task this is
+    exactly one `TargetBuffer`.
+    """
+
+    def __init__(
+        self,
+        tasks: list[str],
+        capacity: int,
+        obs_shapes: dict[str, tuple[int, ...]],
+        chunk_shape: tuple[int, int],
+    ):
+        if not tasks:
+            raise ValueError("the target buffers need at least one task")
+        self.buffers = {t: TargetBuffer(capacity, obs_shapes, chunk_shape) for t in tasks}
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in self.buffers.values())
+
+    @property
+    def n_episodes_added(self) -> int:
+        return sum(b.n_episodes_added for b in self.buffers.values())
+
+    def sizes(self) -> dict[str, int]:
+        return {t: len(b) for t, b in self.buffers.items()}
+
+    def add_episode(self, task: str, obs: dict[str, Tensor], chunks: Tensor) -> None:
+        if task not in self.buffers:
+            raise KeyError(f"no target buffer for task '{task}'; tasks: {sorted(self.buffers)}")
+        self.buffers[task].add_episode(obs, chunks)
+
+    def sample(
+        self, batch_size: int, generator: torch.Generator | None = None
+    ) -> tuple[dict[str, Tensor], Tensor]:
+        """`batch_size` pairs: an equal share from each non-empty task (the remainder to randomly drawn
+        tasks), uniform within a task."""
+        filled = [t for t, b in self.buffers.items() if len(b)]
+        if not filled:
+            raise ValueError("the target buffer is empty")
+        share, extra = divmod(batch_size, len(filled))
+        # (no draw when the tasks divide the batch: a one-task run samples exactly as a TargetBuffer does)
+        lucky = set(torch.randperm(len(filled), generator=generator)[:extra].tolist()) if extra else set()
+        parts = [
+            self.buffers[t].sample(share + (i in lucky), generator)
+            for i, t in enumerate(filled)
+            if share + (i in lucky) > 0
+        ]
+        obs = {k: torch.cat([p[0][k] for p in parts]) for k in parts[0][0]}
+        return obs, torch.cat([p[1] for p in parts])
+
+    def state_dict(self) -> dict:
+        return {"tasks": {t: b.state_dict() for t, b in self.buffers.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Also reads a single `TargetBuffer`'s state (a one-task checkpoint of an earlier version)."""
+        if "tasks" not in state:
+            if len(self.buffers) != 1:
+                raise ValueError("a one-task target buffer cannot be restored into a multi-task run")
+            state = {"tasks": {next(iter(self.buffers)): state}}
+        saved, wanted = sorted(state["tasks"]), sorted(self.buffers)
+        if saved != wanted:
+            raise ValueError(f"the checkpoint's target buffers are of tasks {saved}, this run's {wanted}")
+        for t, b in self.buffers.items():
+            b.load_state_dict(state["tasks"][t])

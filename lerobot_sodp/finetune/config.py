@@ -18,6 +18,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
+from lerobot_sodp.finetune.tasks import assign_tasks
 
 OBJECTIVES = ("ppo", "bc_only")
 ADVANTAGES = ("whiten", "gae")
@@ -39,7 +40,8 @@ class PretrainDatasetConfig:
 @dataclass
 class FinetuneConfig:
     # ---- Rollouts
-    # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks).
+    # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks). With
+    # several tasks env i runs task i % n_tasks, so n_envs must be >= the number of tasks.
     n_envs: int = 8
     # Fine-tuning budget in environment steps, summed over processes (the target-buffer seeding is extra).
     total_env_steps: int = 150_000
@@ -124,15 +126,17 @@ class FinetuneConfig:
     reg_timing: str = "joint"
     # Samples per regulariser batch (bc and pretrain); None = minibatch_size.
     reg_batch_size: int | None = None
-    # Rollouts of the pre-trained planner that seed the target buffer (successful ones are kept); 0 = none.
+    # Rollouts of the pre-trained planner per task that seed the target buffer (successful ones are kept);
+    # 0 = none.
     n_init_episodes: int = 10
-    # While the target buffer is still empty after n_init_episodes (> 0), seeding goes on until it holds a
-    # success or this many seeding episodes have run.
+    # While a task's target buffer is still empty after n_init_episodes (> 0), seeding goes on until every
+    # task's holds a success or this many seeding episodes per task have run.
     max_init_episodes: int = 40
     # A successful episode joins the target buffer up to its first successful chunk (what led to the
     # success), instead of whole (full-length training episodes go on after a success).
     target_until_success: bool = False
-    # Capacity of the target buffer in (observation window, chunk) pairs, FIFO.
+    # Capacity of the target buffer in (observation window, chunk) pairs, FIFO, per task (a multi-task run
+    # keeps one buffer per task and samples them evenly).
     target_size: int = 50_000
     # Pre-training dataset for reg=pretrain.
     pretrain_dataset: PretrainDatasetConfig = field(default_factory=PretrainDatasetConfig)
@@ -140,9 +144,9 @@ class FinetuneConfig:
     # ---- Evaluation, checkpoints, logging
     # Evaluate with deterministic DDIM every this many iterations (0 = only at the end; -1 = never).
     eval_freq: int = 10
-    # Evaluation episodes (on separate envs, fixed seeds).
+    # Evaluation episodes per task (on separate envs, fixed seeds).
     n_eval_episodes: int = 10
-    # Parallel evaluation envs; None = min(n_envs, n_eval_episodes).
+    # Parallel evaluation envs per task; None = min(n_envs // n_tasks, n_eval_episodes), at least 1.
     n_eval_envs: int | None = None
     # Save a checkpoint every this many iterations (0 = only at the end).
     save_freq: int = 10
@@ -252,7 +256,8 @@ def resolve_policy_path(path_or_repo: str) -> Path:
 
 @dataclass
 class FinetunePipelineConfig:
-    # Env to fine-tune on (any registered EnvConfig: metaworld_state, adroit, ...); one task.
+    # Env to fine-tune on (any registered EnvConfig: metaworld_state, adroit, ...). Several tasks
+    # (`--env.task=a,b` or `mt10`) fine-tune one planner on all of them at once.
     env: envs.EnvConfig
     # The pre-trained SODP policy: set with --policy.path=<folder or Hub id> (plus --policy.* overrides).
     policy: PreTrainedConfig | None = None
@@ -289,10 +294,9 @@ class FinetunePipelineConfig:
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
         tasks = require_finetune_env(self.env).task_names()  # an unknown task name fails here
-        if len(tasks) != 1:
-            raise ValueError(
-                f"fine-tuning is per task: --env.task names {len(tasks)} tasks ({tasks}); give one."
-            )
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"--env.task names a task more than once: {tasks}")
+        assign_tasks(tasks, self.finetune.n_envs)  # every task needs an env
         if self.policy.type != "sodp":
             raise ValueError(
                 f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."

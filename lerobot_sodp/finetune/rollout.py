@@ -118,17 +118,17 @@ class ChunkEnv(gym.Wrapper):
 
 
 def make_chunk_vector_env(
-    make_one: Callable[[], gym.Env],
-    n_envs: int,
+    make_ones: list[Callable[[], gym.Env]],
     n_obs_steps: int,
     n_action_steps: int,
     use_async: bool,
     preload: tuple[str, ...] = (),
 ) -> gym.vector.VectorEnv:
-    """`preload`: the env's worker modules (`EnvConfig.worker_modules`), imported once in the forkserver."""
+    """One env per factory in `make_ones` (each env's own task in multi-task fine-tuning). `preload`: the
+    env's worker modules (`EnvConfig.worker_modules`), imported once in the forkserver."""
     return make_vector_env(
-        _ChunkEnvFactory(make_one, n_obs_steps, n_action_steps),
-        n_envs=n_envs,
+        [_ChunkEnvFactory(make_one, n_obs_steps, n_action_steps) for make_one in make_ones],
+        n_envs=len(make_ones),
         use_async=use_async,
         preload=(__name__, *preload),
     )
@@ -204,15 +204,16 @@ class EnvGroups:
     the dev machine: eval/README.md). Env i of the rollout is env i - offset of its group.
     """
 
-    def __init__(self, make_vec: Callable[[int], gym.vector.VectorEnv], n_envs: int, n_groups: int):
+    def __init__(self, make_vec: Callable[[range], gym.vector.VectorEnv], n_envs: int, n_groups: int):
+        """`make_vec(envs)`: the vector env of the rollout's envs `envs` (a range of env indices)."""
         n_groups = max(1, min(n_groups, n_envs))
         sizes = [n_envs // n_groups + (g < n_envs % n_groups) for g in range(n_groups)]
         starts = np.cumsum([0, *sizes[:-1]])
         self.slices = [slice(int(a), int(a) + n) for a, n in zip(starts, sizes, strict=True)]
         self.groups: list[gym.vector.VectorEnv] = []
         try:
-            for n in sizes:
-                self.groups.append(make_vec(n))
+            for sl in self.slices:
+                self.groups.append(make_vec(range(sl.start, sl.stop)))
         except BaseException:
             self.close()
             raise
@@ -301,7 +302,7 @@ def collect(
     """Rollout phase: reset with `seeds`, run storage.n_steps chunks per env, fill `storage`.
 
     The groups are pipelined: group g's chunk t is sampled while the other groups' chunks are executing.
-    Returns the episodes that ended in this rollout: [{"success", "return", "length"}].
+    Returns the episodes that ended in this rollout: [{"env", "success", "return", "length"}].
     """
     cfg = chain.model.config
     episodes: list[dict] = []
@@ -327,6 +328,7 @@ def collect(
         for e in np.flatnonzero(info["episode_done"]):
             episodes.append(
                 {
+                    "env": sl.start + int(e),
                     "success": bool(info["episode_success"][e]),
                     "return": float(info["episode_return"][e]),
                     "length": int(info["episode_length"][e]),
@@ -373,15 +375,24 @@ def evaluate(
     n_episodes: int,
     seed: int,
     timeout: float | None,
+    env_tasks: list[str] | None = None,
 ) -> dict[str, float]:
     """Deterministic DDIM (eta = --policy.ddim_eta, 0 by default; fixed noise per seed) with the inference
-    weights, as lerobot-eval runs the policy. One episode per env per round; seeds seed, seed+1, ..."""
+    weights, as lerobot-eval runs the policy. One episode per env per round; seeds seed, seed+1, ...
+
+    `env_tasks[i]`: the task env i runs (None: one task). Rounds go on until every task has `n_episodes`;
+    the overall rates are the mean over tasks, and with several tasks each task's rate is returned too
+    (`eval_success_rate/<task>`)."""
     cfg = policy.config
     n_envs = vec.num_envs
+    env_tasks = env_tasks or [""] * n_envs
+    tasks = list(dict.fromkeys(env_tasks))
     shape = (cfg.horizon, cfg.action_feature.shape[0])
-    successes, returns = [], []
-    while len(successes) < n_episodes:
-        first = seed + len(successes)
+    successes: dict[str, list[bool]] = {t: [] for t in tasks}
+    returns: dict[str, list[float]] = {t: [] for t in tasks}
+    done = 0
+    while min(len(v) for v in successes.values()) < n_episodes:
+        first = seed + done
         raw, _ = vec_reset(vec, [first + i for i in range(n_envs)], timeout)
         generator = torch.Generator().manual_seed(first)
         active = np.ones(n_envs, dtype=bool)
@@ -391,8 +402,14 @@ def evaluate(
             chunk = policy.predict_action_chunk(adapter(raw), noise=noise)
             raw, _, _, _, info = vec_step(vec, postprocessor(chunk).cpu().numpy(), timeout)
             for e in np.flatnonzero(active & info["episode_done"]):
-                successes.append(bool(info["episode_success"][e]))
-                returns.append(float(info["episode_return"][e]))
+                successes[env_tasks[e]].append(bool(info["episode_success"][e]))
+                returns[env_tasks[e]].append(float(info["episode_return"][e]))
                 active[e] = False
-    successes, returns = successes[:n_episodes], returns[:n_episodes]
-    return {"eval_success_rate": float(np.mean(successes)), "eval_return": float(np.mean(returns))}
+        done += n_envs
+    rate = {t: float(np.mean(successes[t][:n_episodes])) for t in tasks}
+    mean_return = {t: float(np.mean(returns[t][:n_episodes])) for t in tasks}
+    out = {"eval_success_rate": float(np.mean(list(rate.values()))),
+           "eval_return": float(np.mean(list(mean_return.values())))}  # fmt: skip
+    if len(tasks) > 1:
+        out.update({f"eval_success_rate/{t}": r for t, r in rate.items()})
+    return out

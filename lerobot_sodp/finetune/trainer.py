@@ -29,12 +29,12 @@ from lerobot_sodp.envs.base import require_finetune_env
 from lerobot_sodp.finetune import advantages as adv_lib
 from lerobot_sodp.finetune import checkpoint as ckpt
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.buffers import TargetBuffer, episode_segments
+from lerobot_sodp.finetune.buffers import TaskTargetBuffers, episode_segments
 from lerobot_sodp.finetune.chain import FineTunedChain
 from lerobot_sodp.finetune.config import FinetunePipelineConfig
 from lerobot_sodp.finetune.counters import RunCounters
 from lerobot_sodp.finetune.distributed import Processes
-from lerobot_sodp.finetune.metrics import MetricsLog, plot_learning_curve
+from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns, plot_learning_curve
 from lerobot_sodp.finetune.rollout import (
     EnvGroups,
     EnvWorkerError,
@@ -45,6 +45,7 @@ from lerobot_sodp.finetune.rollout import (
     evaluate,
     make_chunk_vector_env,
 )
+from lerobot_sodp.finetune.tasks import TaskReturnScalers, assign_tasks, task_columns, whiten_per_task
 
 logger = logging.getLogger(__name__)
 
@@ -112,6 +113,11 @@ class Finetuner:
         self.step_weights = obj.denoising_discount(n_ft, ft.gamma_denoising).to(self.device)
         self.adapter = ObservationAdapter(self.preprocessor, self.obs_keys)
 
+        # ---- Tasks: env i runs env_tasks[i] (round-robin); with several, one planner learns them all
+        self.tasks = self.env_cfg.task_names()
+        self.env_tasks = assign_tasks(self.tasks, ft.n_envs)
+        self.columns = task_columns(self.env_tasks)
+
         # ---- Optimizers (planner and critic apart), critic, reward scale, target buffer, pre-training data
         self.planner_params = list(self.policy.model.parameters())
         self.optimizers = {"planner": torch.optim.Adam(self.planner_params, lr=ft.lr, eps=1e-5)}
@@ -125,19 +131,18 @@ class Finetuner:
                 self.critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(self.device)
             self.critic_params = list(self.critic.parameters())
             self.optimizers["critic"] = torch.optim.Adam(self.critic_params, lr=ft.critic_lr, eps=1e-5)
-        self.return_scaler = adv_lib.ReturnScaler(ft.gamma) if ft.running_reward_scale else None
+        self.return_scaler = TaskReturnScalers(self.tasks, ft.gamma) if ft.running_reward_scale else None
         self.target = (
-            TargetBuffer(ft.target_size, self.obs_shapes, self.chain_shape[1:])
+            TaskTargetBuffers(self.tasks, ft.target_size, self.obs_shapes, self.chain_shape[1:])
             if ft.uses_target_buffer
             else None
         )
         self.pretrain_batches = self._pretrain_batches() if ft.reg == "pretrain" else None
 
         # ---- Envs
-        (self.task,) = self.env_cfg.task_names()  # one task: checked by cfg.validate()
         self.n_steps = ft.n_steps or math.ceil(self.env_cfg.episode_length / pcfg.n_action_steps)
         self.train_env = self._make_train_envs()
-        self.eval_env = None
+        self.eval_env, self.eval_env_tasks = None, []
         self.storage = RolloutStorage.allocate(
             self.n_steps, ft.n_envs, self.obs_shapes, self.chain_shape, len(self.chain.ft_indices)
         )
@@ -151,6 +156,7 @@ class Finetuner:
             MetricsLog(
                 self.output_dir / METRICS_CSV,
                 resume_iteration=self.counters.iteration if cfg.resume else None,
+                extra_columns=per_task_columns(self.tasks),
             )
             if self.is_main
             else None
@@ -170,18 +176,23 @@ class Finetuner:
 
     def _make_train_envs(self) -> EnvGroups:
         groups = self.ft.env_groups if self.ft.async_envs else 1
-        make = functools.partial(self._make_env, terminate_on_success=self.ft.end_on_success)
+
+        def make(envs: range):
+            tasks = [self.env_tasks[i] for i in envs]
+            return self._make_env(tasks, terminate_on_success=self.ft.end_on_success)
+
         return EnvGroups(make, self.ft.n_envs, groups)
 
-    def _make_env(self, n_envs: int, terminate_on_success: bool | None = None):
-        """`terminate_on_success`: None keeps the env config's choice (evaluation)."""
-        make_one = functools.partial(
-            self.env_cfg.make_single_env, self.task, terminate_on_success=terminate_on_success
-        )
+    def _make_env(self, tasks: list[str], terminate_on_success: bool | None = None):
+        """A vector env whose env i runs tasks[i]. `terminate_on_success`: None keeps the env config's
+        choice (evaluation)."""
+        make_ones = [
+            functools.partial(self.env_cfg.make_single_env, task, terminate_on_success=terminate_on_success)
+            for task in tasks
+        ]
         cfg = self.policy.config
         return make_chunk_vector_env(
-            make_one,
-            n_envs,
+            make_ones,
             cfg.n_obs_steps,
             cfg.n_action_steps,
             self.ft.async_envs,
@@ -280,6 +291,7 @@ class Finetuner:
             if self.ft.target_until_success:
                 stop = start + int(storage.chunk_success[start:stop, env].nonzero()[0, 0]) + 1
             self.target.add_episode(
+                self.env_tasks[env],
                 {k: v[start:stop, env] for k, v in storage.obs.items()},
                 storage.chains[start:stop, env, -1],
             )
@@ -297,14 +309,16 @@ class Finetuner:
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Advantage phase: (advantages, returns, values), each (T, N); returns/values only for gae.
 
-        Rewards are first scaled (constant, then the running return std); GAE bootstraps time-limit
-        truncations from V(last window) and stops the return at true terminations only."""
+        Rewards are first scaled (constant, then the running return std of their task); GAE bootstraps
+        time-limit truncations from V(last window) and stops the return at true terminations only.
+        Advantages are standardised within each task."""
         rewards = storage.rewards * self.ft.reward_scale
         if self.return_scaler is not None:
-            self.return_scaler.update(rewards, storage.dones, reduce_sum=self.procs.sum)
-            rewards = self.return_scaler.scale(rewards)
+            rewards = self.return_scaler.update_and_scale(
+                rewards, storage.dones, self.columns, reduce_sum=self.procs.sum
+            )
         if self.critic is None:
-            return adv_lib.whiten(rewards), None, None
+            return whiten_per_task(rewards, self.columns), None, None
         values = self._values(storage.obs)
         next_values = adv_lib.next_state_values(
             values,
@@ -316,7 +330,7 @@ class Finetuner:
         adv, returns = adv_lib.gae(
             rewards, values, next_values, storage.dones, self.ft.gamma, self.ft.gae_lambda
         )
-        return adv_lib.whiten(adv), returns, values
+        return whiten_per_task(adv, self.columns), returns, values
 
     def regulariser(self, obs: dict, chains: torch.Tensor) -> torch.Tensor | None:
         """The regulariser's loss on this minibatch, or None when it has nothing to act on (none; an empty
@@ -462,7 +476,9 @@ class Finetuner:
     def evaluate(self) -> dict[str, float]:
         ft = self.ft
         if self.eval_env is None:  # the env config's own episode ends, as lerobot-eval runs them
-            self.eval_env = self._make_env(ft.n_eval_envs or min(ft.n_envs, ft.n_eval_episodes))
+            per_task = ft.n_eval_envs or max(1, min(ft.n_envs // len(self.tasks), ft.n_eval_episodes))
+            self.eval_env_tasks = assign_tasks(self.tasks, per_task * len(self.tasks))
+            self.eval_env = self._make_env(self.eval_env_tasks)
         return evaluate(
             self.eval_env,
             self.policy,
@@ -471,6 +487,7 @@ class Finetuner:
             ft.n_eval_episodes,
             seed=self.cfg.seed + 1_000_000,
             timeout=ft.env_timeout_s,
+            env_tasks=self.eval_env_tasks,
         )
 
     def save(self) -> Path | None:
@@ -494,7 +511,7 @@ class Finetuner:
                 rank_states=states,
             )
             plot_learning_curve(
-                self.output_dir / METRICS_CSV, self.output_dir / LEARNING_CURVE, title=self.task
+                self.output_dir / METRICS_CSV, self.output_dir / LEARNING_CURVE, title=", ".join(self.tasks)
             )
             logger.info(f"Checkpoint {path}")
         self.procs.barrier()
@@ -504,15 +521,19 @@ class Finetuner:
     # -------------------------------------------------------------------------------------------
 
     def _seeding(self) -> bool:
-        """Seed while fewer than n_init_episodes ran, and on while the target buffer is still empty, up to
-        max_init_episodes (n_init_episodes=0: no seeding). Decided on sums over processes, so all of them
-        seed (or update) together."""
+        """Seed while fewer than n_init_episodes per task ran, and on while some task's target buffer is
+        still empty, up to max_init_episodes per task (n_init_episodes=0: no seeding). The tasks share the
+        envs evenly, so per task is the total over the number of tasks. Decided on sums over processes, so
+        all of them seed (or update) together."""
         if self.target is None or self.ft.n_init_episodes == 0:
             return False
+        n_tasks = len(self.tasks)
         episodes = self.procs.sum(self.counters.seed_episodes)
-        if episodes < self.ft.n_init_episodes:
+        if episodes < self.ft.n_init_episodes * n_tasks:
             return True
-        return self.procs.sum(len(self.target)) == 0 and episodes < self.ft.max_init_episodes
+        sizes = self.target.sizes()
+        empty = any(self.procs.sum(sizes[t]) == 0 for t in self.tasks)
+        return empty and episodes < self.ft.max_init_episodes * n_tasks
 
     def iterate(self) -> dict:
         """One iteration (seeding or fine-tuning); returns its metrics row."""
@@ -555,6 +576,21 @@ class Finetuner:
             skipped_updates=c.skipped_updates,
             env_steps_per_s=steps / (time.perf_counter() - t0),
         )
+        if len(self.tasks) > 1:
+            row.update(self._per_task_row(episodes))
+        return row
+
+    def _per_task_row(self, episodes: list[dict]) -> dict:
+        """Each task's training success rate (summed over processes) and target buffer size."""
+        row = {}
+        sizes = self.target.sizes() if self.target is not None else {}
+        for t in self.tasks:
+            mine = [e for e in episodes if self.env_tasks[e["env"]] == t]
+            n_done = self.procs.sum(len(mine))
+            n_success = self.procs.sum(sum(e["success"] for e in mine))
+            row[f"success_rate/{t}"] = n_success / n_done if n_done else float("nan")
+            if self.target is not None:
+                row[f"target_buffer_size/{t}"] = sizes[t]
         return row
 
     def _request_stop(self, signum, _frame) -> None:
