@@ -53,7 +53,8 @@ class ConvertConfig(DatasetOutputConfig):
     action_dim: int | None = None
     # dp3_zarr: point-cloud columns to keep, 3 (xyz) or 6 (xyz + rgb).
     point_dim: int = 3
-    # sb3: allow unpickling the buffer (unpickling runs code: only for files you trust).
+    # sb3: allow unpickling the buffer (numpy arrays and SB3/gymnasium/torch objects only, other globals are
+    # refused; still, only for files you trust).
     trust_pickle: bool = False
     # Frames per second written to the dataset; unset = the format's own rate (Meta-World 80, Adroit 100).
     fps: int | None = None
