@@ -10,8 +10,6 @@ No `from __future__ import annotations` here: LeRobot's policy contract test rea
 """
 
 import copy
-import json
-import os
 from collections import deque
 from pathlib import Path
 
@@ -22,7 +20,7 @@ from torch import Tensor, nn
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.compat import describe, feature_mismatches, planner_features
-from lerobot_sodp.config_loading import private_tempdir
+from lerobot_sodp.config_loading import private_tempdir, stored_config
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD
 from lerobot_sodp.diffusion import ChainSample, NoiseSchedule
@@ -195,10 +193,10 @@ class SODPPolicy(PreTrainedPolicy):
         cls, pretrained_name_or_path: str | Path, *, config: SODPConfig | None = None, **kwargs
     ) -> "SODPPolicy":
         """LeRobot's loader, after checking that `config` (lerobot-eval puts the env's action into it) has
-        the features the checkpoint was trained with: a mismatch is named here, not as a weight-size error."""
-        stored = Path(pretrained_name_or_path) / "config.json"
-        if config is not None and os.path.isdir(pretrained_name_or_path) and stored.is_file():
-            saved = json.loads(stored.read_text())
+        the features the checkpoint (a folder or a Hub id) was trained with: a mismatch is named here, not
+        as a weight-size error."""
+        saved = stored_config(pretrained_name_or_path, **kwargs) if config is not None else None
+        if saved is not None:
             trained = {**saved.get("input_features", {}), **saved.get("output_features", {})}
             wanted = {k: v for k, v in trained.items() if k in planner_features(config)}
             given = {**(config.input_features or {}), **(config.output_features or {})}

@@ -1,7 +1,9 @@
 """Wrong planner/env/dataset combinations are refused before any work, with a message naming both sides."""
 
 import logging
+import shutil
 import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,7 +14,7 @@ from lerobot.policies.factory import make_policy
 from test_policy import make_config
 
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
-from lerobot_sodp.config_loading import load_policy_config
+from lerobot_sodp.config_loading import load_policy_config, stored_config
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.envs.adroit_config import AdroitEnvConfig
@@ -90,6 +92,40 @@ def test_lerobot_eval_loading_path_refuses_an_other_action_width(state_planner):
     cfg.pretrained_path = state_planner
     policy = make_policy(cfg, env_cfg=MetaworldStateEnvConfig(task="reach-v3"))  # the env it fits loads
     assert policy.config.action_feature.shape == (4,)
+
+
+def hub_cache_with(cache: Path, repo_id: str, checkpoint: Path, monkeypatch) -> None:
+    """Make `checkpoint` the cached `main` of `repo_id` in a fresh HF cache (huggingface_hub's own layout:
+    models--org--name/snapshots/<commit>/<files> and refs/main), which offline Hub loading reads."""
+    import huggingface_hub.constants
+
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    repo = cache / f"models--{repo_id.replace('/', '--')}"
+    shutil.copytree(checkpoint, repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    monkeypatch.setenv("HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(cache))  # read at import time
+
+
+def test_lerobot_eval_loading_path_refuses_a_hub_planner_of_other_width(state_planner, tmp_path, monkeypatch):
+    """As `lerobot-eval --policy.path=ORG/NAME` does, offline from the HF cache: the stored config.json is
+    compared before the weights load (they would fail with a bare size-mismatch error)."""
+    repo_id = "someone/metaworld-planner"
+    hub_cache_with(tmp_path / "hub", repo_id, state_planner, monkeypatch)
+    cfg = PreTrainedConfig.from_pretrained(repo_id)
+    cfg.pretrained_path = Path(repo_id)  # what lerobot-eval's config sets
+    with pytest.raises(ValueError) as exc:
+        make_policy(cfg, env_cfg=AdroitEnvConfig(task="door"))
+    msg = str(exc.value)
+    assert f"The planner at {repo_id} was trained on observation.state (39,), action (4,)" in msg
+    assert "action: the planner needs (4,), got (28,)" in msg
+    cfg = PreTrainedConfig.from_pretrained(repo_id)
+    cfg.pretrained_path = Path(repo_id)
+    policy = make_policy(cfg, env_cfg=MetaworldStateEnvConfig(task="reach-v3"))  # the env it fits loads
+    assert policy.config.action_feature.shape == (4,)
+    # Nothing to read (not cached offline, not a repo id): no check here, LeRobot's loader reports it.
+    assert stored_config("someone/not-cached") is None and stored_config("not a/repo/id") is None
 
 
 def test_select_action_names_the_key_and_both_shapes():
