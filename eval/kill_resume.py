@@ -8,7 +8,7 @@
    `--resume=true` until it finishes. Before each rerun: `checkpoints/last` resolves to a complete
    checkpoint (or there is none yet), the env workers are gone within 5 s. At the end: no metrics row lost
    or repeated (iterations 0..N once each), the final evaluation success against the reference's.
-   Each kill is labelled with what the run was doing (`checkpoint` if a `.tmp` checkpoint folder existed,
+   Each kill is labelled with what the run was doing (`checkpoint` if a checkpoint staging folder existed,
    else `env steps` if env workers were using the CPU (rollout or evaluation), `learner busy` if only the
    learner was (sampling chunks or updating), `startup` before the first metrics row), sampled from /proc
    over the 0.1 s before the kill; every third kill waits for a checkpoint write and lands inside it.
@@ -174,9 +174,9 @@ def checkpoint_state(out: Path) -> str:
 
 
 def partial_checkpoints(out: Path) -> set[str]:
-    """The `.<step>.tmp` checkpoint folders now (a save in progress, or what a killed save left)."""
+    """The `.<step>.tmp-<pid>-<id>` staging folders now (a save in progress, or what a killed save left)."""
     folder = out / "checkpoints"
-    return {p.name for p in folder.glob(".*.tmp")} if folder.exists() else set()
+    return {p.name for p in folder.glob(".*.tmp-*-*")} if folder.exists() else set()
 
 
 def phase_of(pid: int, out: Path, started: float, stale: set[str]) -> str:
@@ -239,7 +239,7 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             if proc.wait() != 0:
                 raise SystemExit(f"the last rerun failed with exit {proc.returncode}; see {log}")
             break
-        # every third kill waits for a checkpoint write (a .tmp folder) and kills inside it; the others
+        # every third kill waits for a checkpoint write (a staging folder) and kills inside it; the others
         # kill after a random delay
         at_checkpoint = len(events) % 3 == 2
         stale = partial_checkpoints(out)

@@ -1,8 +1,22 @@
 """What a SIGKILL at any moment can leave behind, and how the next run reads it (eval/kill_resume.py drives
 the real commands; these are the pieces it relies on, in isolation)."""
 
-from lerobot_sodp.finetune.checkpoint import point_last_at, remove_partial_checkpoints
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
+from lerobot_sodp.finetune.checkpoint import point_last_at, save_checkpoint
 from lerobot_sodp.finetune.metrics import COLUMNS, MetricsLog, read_metrics
+
+
+def dead_pid() -> int:
+    """The pid of a process that has exited (what a SIGKILLed writer's staging names)."""
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    return dead.pid
 
 
 def test_last_is_swapped_in_one_rename_and_never_missing(tmp_path):
@@ -16,12 +30,75 @@ def test_last_is_swapped_in_one_rename_and_never_missing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000010", "000020", "last"]
 
 
-def test_partial_checkpoint_folders_are_removed_and_whole_ones_kept(tmp_path):
+def test_killed_saves_of_any_step_are_removed_and_whole_ones_kept(tmp_path):
     (tmp_path / "000010").mkdir()
-    (tmp_path / ".000020.tmp" / "pretrained_model").mkdir(parents=True)
     point_last_at(tmp_path / "000010")
-    assert [p.name for p in remove_partial_checkpoints(tmp_path)] == [".000020.tmp"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["000010", "last"]
+    (tmp_path / ".last.tmp").symlink_to("000010")  # point_last_at's own leftover, handled there
+    killed = tmp_path / f".000020.tmp-{dead_pid()}-0123abcd"
+    (killed / "pretrained_model").mkdir(parents=True)
+    live = staging_dir(tmp_path / "000030")  # a save in progress in this process
+    live.mkdir()
+    assert remove_stale_staging_in(tmp_path) == [killed]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".last.tmp", live.name, "000010", "last"])
+
+
+@dataclass
+class _Cfg:
+    seed: int = 0
+
+
+class _Processor:
+    """A processor pipeline's save_pretrained, writing one file (or failing, as a full disk would)."""
+
+    def __init__(self, name: str, fail: bool = False) -> None:
+        self.name, self.fail = name, fail
+
+    def save_pretrained(self, path: Path) -> None:
+        if self.fail:
+            raise OSError(28, "No space left on device")
+        (Path(path) / f"{self.name}.json").write_text("{}")
+
+
+def test_save_checkpoint_stages_renames_and_never_replaces_a_saved_step(tmp_path):
+    import torch
+    from test_policy import make_config
+
+    from lerobot_sodp.modeling_sodp import SODPPolicy
+
+    policy = SODPPolicy(make_config())
+    critic = torch.nn.Linear(3, 1)
+    parts = dict(
+        policy=policy,
+        postprocessor=_Processor("post"),
+        cfg=_Cfg(),
+        optimizers={"planner": torch.optim.Adam(policy.parameters())},
+        frozen=torch.nn.Linear(3, 3),
+        critic=critic,
+        rank_states=[{"rank": 0}],
+    )
+    checkpoints = tmp_path / "checkpoints"
+    killed = checkpoints / f".000050.tmp-{dead_pid()}-0123abcd"  # a kill inside an earlier save
+    killed.mkdir(parents=True)
+    first = save_checkpoint(tmp_path, 100, 300, preprocessor=_Processor("pre"), **parts)
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000100", "last"]
+    assert (checkpoints / "last").resolve() == first.resolve()
+    state = first / "training_state"
+    assert (first / "pretrained_model" / "model.safetensors").is_file()
+    assert {"critic.safetensors", "frozen_model.safetensors", "finetune_state_rank0.pt"} <= {
+        p.name for p in state.iterdir()
+    }
+    (first / "pretrained_model" / "marker").write_text("kept")
+    assert save_checkpoint(tmp_path, 100, 300, preprocessor=_Processor("pre"), **parts) == first
+    assert (first / "pretrained_model" / "marker").read_text() == "kept"  # the saved step is not rewritten
+    with pytest.raises(OSError, match="No space left"):
+        save_checkpoint(tmp_path, 200, 300, preprocessor=_Processor("pre", fail=True), **parts)
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000100", "last"]  # no staging left behind
+    assert (checkpoints / "last").resolve() == first.resolve()
+    with torch.no_grad():
+        critic.weight[0, 0] = float("nan")
+    with pytest.raises(RuntimeError, match="critic weight 'weight' holds NaN"):
+        save_checkpoint(tmp_path, 200, 300, preprocessor=_Processor("pre"), **parts)
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["000100", "last"]
 
 
 def test_resume_drops_an_unfinished_last_metrics_line(tmp_path):
@@ -39,16 +116,12 @@ def test_resume_drops_an_unfinished_last_metrics_line(tmp_path):
 
 
 def test_stale_staging_of_a_dead_writer_is_removed_and_a_live_ones_kept(tmp_path):
-    import subprocess
+    from lerobot_sodp.data.writing.staging import remove_stale_staging
 
-    from lerobot_sodp.data.writing.staging import remove_stale_staging, staging_dir
-
-    dead = subprocess.Popen(["true"])
-    dead.wait()
     target = tmp_path / "ds"
-    stale = tmp_path / f".ds.tmp-{dead.pid}-0123abcd"
+    stale = tmp_path / f".ds.tmp-{dead_pid()}-0123abcd"
     live = staging_dir(target)  # this process's own
-    other = tmp_path / f".ds2.tmp-{dead.pid}-0123abcd"  # another output's staging
+    other = tmp_path / f".ds2.tmp-{dead_pid()}-0123abcd"  # another output's staging
     for p in (stale, live, other):
         p.mkdir()
     assert remove_stale_staging(target) == [stale]
@@ -56,7 +129,6 @@ def test_stale_staging_of_a_dead_writer_is_removed_and_a_live_ones_kept(tmp_path
 
 
 def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path):
-    import pytest
     from lerobot.configs.policies import PreTrainedConfig
     from test_policy import make_config
 

@@ -10,9 +10,11 @@ them:
                             (run counters, target buffer, reward scale, per-process RNG)
     checkpoints/last -> <env_steps>
 
-A checkpoint is written to a hidden sibling folder and renamed into place, and refused if any weight is not
-finite, so a NaN never reaches a checkpoint; `last` is swapped with one atomic rename (LeRobot's
-`update_last_checkpoint` unlinks it first), so a kill at any moment leaves `last` on a complete checkpoint.
+A checkpoint is written to a hidden staging sibling (`.<step>.tmp-<pid>-<id>`, as every writer here:
+`lerobot_sodp.data.writing.staging`) and renamed into place, and refused if any weight is not finite, so a
+NaN never reaches a checkpoint; `last` is swapped with one atomic rename (LeRobot's `update_last_checkpoint`
+unlinks it first), so a kill at any moment leaves `last` on a complete checkpoint. A step already saved is
+never replaced or deleted; the next save removes what killed saves left.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ from lerobot.utils.constants import (
 )
 from safetensors.torch import load_file, save_file
 
+from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
+
 FINETUNE_CONFIG = "finetune_config.json"
 FROZEN_MODEL = "frozen_model.safetensors"
 CRITIC = "critic.safetensors"
@@ -54,14 +58,6 @@ def point_last_at(checkpoint_dir: Path) -> None:
         link.unlink()
     link.symlink_to(checkpoint_dir.name)
     os.replace(link, checkpoint_dir.parent / LAST_CHECKPOINT_LINK)
-
-
-def remove_partial_checkpoints(checkpoints: Path) -> list[Path]:
-    """Hidden `.<step>.tmp` folders a killed save left behind (never a checkpoint `last` points at)."""
-    partial = sorted(p for p in checkpoints.glob(".*.tmp") if p.is_dir() and not p.is_symlink())
-    for p in partial:
-        shutil.rmtree(p)
-    return partial
 
 
 def assert_finite(module: torch.nn.Module, what: str) -> None:
@@ -102,21 +98,26 @@ def save_checkpoint(
     if final.is_dir():  # this step is saved (complete: only whole checkpoints are renamed into place)
         point_last_at(final)
         return final
-    remove_partial_checkpoints(final.parent)
-    tmp = final.parent / f".{final.name}.tmp"
-    pretrained = tmp / PRETRAINED_MODEL_DIR
-    policy.save_pretrained(pretrained)
-    preprocessor.save_pretrained(pretrained)
-    postprocessor.save_pretrained(pretrained)
-    save_config(cfg, pretrained / FINETUNE_CONFIG)
-    save_training_state(tmp, env_steps, optimizers, None, num_processes=len(rank_states))
-    state_dir = tmp / TRAINING_STATE_DIR
-    save_file({k: v.contiguous() for k, v in frozen.state_dict().items()}, state_dir / FROZEN_MODEL)
-    if critic is not None:
-        save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, state_dir / CRITIC)
-    for rank, state in enumerate(rank_states):
-        torch.save(state, state_dir / rank_state_file(rank))
-    tmp.rename(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging_in(final.parent)  # killed saves of any step (never a whole checkpoint or `last`)
+    tmp = staging_dir(final)
+    try:
+        pretrained = tmp / PRETRAINED_MODEL_DIR
+        policy.save_pretrained(pretrained)
+        preprocessor.save_pretrained(pretrained)
+        postprocessor.save_pretrained(pretrained)
+        save_config(cfg, pretrained / FINETUNE_CONFIG)
+        save_training_state(tmp, env_steps, optimizers, None, num_processes=len(rank_states))
+        state_dir = tmp / TRAINING_STATE_DIR
+        save_file({k: v.contiguous() for k, v in frozen.state_dict().items()}, state_dir / FROZEN_MODEL)
+        if critic is not None:
+            save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, state_dir / CRITIC)
+        for rank, state in enumerate(rank_states):
+            torch.save(state, state_dir / rank_state_file(rank))
+        tmp.rename(final)  # not move_into_place: a saved step is never replaced
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     point_last_at(final)
     return final
 

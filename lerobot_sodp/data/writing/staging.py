@@ -30,19 +30,38 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _writer_pid(path: Path, name: str | None) -> int | None:
+    """The pid in a staging name `.<name>.<kind>-<pid>-<id>` (of `name`, or of any output if None)."""
+    head, *pid_id = path.name.rsplit("-", 2)
+    output, dot, kind = head[1:].rpartition(".")
+    if not head.startswith(".") or not dot or not kind or len(pid_id) != 2 or not pid_id[0].isdigit():
+        return None
+    return int(pid_id[0]) if name is None or output == name else None
+
+
+def _remove_stale(folder: Path, name: str | None, pattern: str) -> list[Path]:
+    removed = []
+    for path in sorted(folder.glob(pattern)):
+        pid = _writer_pid(path, name)
+        if pid is not None and pid != os.getpid() and not _alive(pid):
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
 def remove_stale_staging(target: Path) -> list[Path]:
     """Remove `target`'s staging siblings whose writing process no longer runs; return them."""
     target = Path(target)
-    removed = []
-    for path in target.parent.glob(f".{glob.escape(target.name)}.*-*-*"):
-        kind_pid = path.name[len(target.name) + 2 :].split("-")
-        if len(kind_pid) != 3 or not kind_pid[1].isdigit():
-            continue
-        pid = int(kind_pid[1])
-        if pid != os.getpid() and not _alive(pid):
-            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
-            removed.append(path)
-    return removed
+    return _remove_stale(target.parent, target.name, f".{glob.escape(target.name)}.*-*-*")
+
+
+def remove_stale_staging_in(folder: Path) -> list[Path]:
+    """Remove the staging folders of every output in `folder` whose writing process no longer runs (for
+    outputs named as they are written, like one checkpoint per step); return them."""
+    return _remove_stale(Path(folder), None, ".*.*-*-*")
 
 
 def move_into_place(tmp: Path, target: Path) -> None:
