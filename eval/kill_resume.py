@@ -7,11 +7,14 @@
    with SIGKILL (the main process only, as the OOM killer does) after random delays and rerun with
    `--resume=true` until it finishes. Before each rerun: `checkpoints/last` resolves to a complete
    checkpoint (or there is none yet), the env workers are gone within 5 s. At the end: no metrics row lost
-   or repeated (iterations 0..N once each), the final evaluation success against the reference's.
-   Each kill is labelled with what the run was doing (`checkpoint` if a checkpoint staging folder existed,
-   else `env steps` if env workers were using the CPU (rollout or evaluation), `learner busy` if only the
-   learner was (sampling chunks or updating), `startup` before the first metrics row), sampled from /proc
-   over the 0.1 s before the kill; every third kill waits for a checkpoint write and lands inside it.
+   or repeated (iterations 0..N once each), how many rows equal the reference's (a resume restores the run
+   exactly, so all should), the final evaluation success against the reference's.
+   Each kill is labelled with what the run was doing, sampled from /proc over the 0.1 s before it:
+   `checkpoint` (a checkpoint staging folder exists), `rollout` (training env workers step: their context
+   switches rise), `evaluation` (evaluation env workers do: the workers started after the n_envs training
+   ones), `update` (only the learner does), `startup` (before the first metrics row). The kills cycle through
+   targets: a random moment, the next evaluation, the next checkpoint write, the next update; a targeted
+   kill waits (polling) until the run is in that phase, so every phase is hit.
 2. `lerobot-sodp-convert` and 3. `lerobot-sodp-collect --behavior=random`: killed at random moments; after
    each kill nothing is at `--root` (or a whole dataset, if the command had finished); the same command
    then succeeds without `--overwrite`, and the output folder holds the dataset and nothing else.
@@ -38,6 +41,7 @@ import numpy as np
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "WANDB_MODE": "disabled"}
 CKPT_FILES = ("pretrained_model/config.json", "pretrained_model/model.safetensors", "training_state")
+TRAIN_ENVS = 4  # --finetune.n_envs of the killed fine-tune (its first TRAIN_ENVS env workers train)
 
 
 # ---- process helpers -------------------------------------------------------------------------------------
@@ -56,6 +60,38 @@ def descendants(pid: int) -> list[int]:
         except (FileNotFoundError, ProcessLookupError):
             continue
     return sorted(set(out))
+
+
+def _stat(pid: int) -> list[str]:
+    """/proc/<pid>/stat fields from the state on (field 3), or [] for a process that is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return []
+
+
+def env_workers(pid: int) -> list[int]:
+    """The async env workers of fine-tune process `pid`, oldest first: the forkserver's children (the
+    forkserver is the child whose command line runs multiprocessing.forkserver)."""
+    for child in descendants(pid):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if b"multiprocessing.forkserver" in cmdline:
+            workers = [w for w in descendants(child) if _stat(w)]
+            return sorted(workers, key=lambda w: int(_stat(w)[19]))  # field 22: start time
+    return []
+
+
+def switches(pid: int) -> int:
+    """Context switches of `pid` so far: an env worker blocked waiting for its next command makes none, one
+    that steps makes several per step (its IPC), however cheap the env's own CPU time."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except (FileNotFoundError, ProcessLookupError):
+        return 0
+    return sum(int(line.split()[1]) for line in lines if line.split(":")[0].endswith("ctxt_switches"))
 
 
 def cpu_ticks(pid: int) -> int:
@@ -148,7 +184,7 @@ def finetune_cmd(planner: Path, out: Path, seed: int, resume: bool = False) -> l
         "--env.type=sodp_toy_target",
         "--env.success_distance=0.15",  # tighter than the default 0.5, so that success is not 1 at once
         "--policy.device=cpu",
-        "--finetune.n_envs=4",
+        f"--finetune.n_envs={TRAIN_ENVS}",
         "--finetune.total_env_steps=10000",
         "--finetune.eval_freq=3",
         "--finetune.n_eval_episodes=8",
@@ -184,24 +220,52 @@ def phase_of(pid: int, out: Path, started: float, stale: set[str]) -> str:
     the partial checkpoints a previous kill left (the next save removes them)."""
     if partial_checkpoints(out) - stale:
         return "checkpoint"
-    kids = descendants(pid)
+    workers = env_workers(pid)
     metrics = out / "metrics.csv"
-    if not kids or not metrics.exists() or metrics.stat().st_mtime < started:
+    if not workers or not metrics.exists() or metrics.stat().st_mtime < started:
         return "startup"
-    before = {p: cpu_ticks(p) for p in [pid, *kids]}
+    train, evaluation = workers[:TRAIN_ENVS], workers[TRAIN_ENVS:]
+    learner, active = cpu_ticks(pid), {p: switches(p) for p in workers}
     time.sleep(0.1)
     if partial_checkpoints(out) - stale:
         return "checkpoint"
-    busy = {p: cpu_ticks(p) - t for p, t in before.items()}
-    if sum(v for p, v in busy.items() if p != pid) >= 2:  # >= 20 ms of env-worker CPU in 0.1 s
-        return "env steps"
-    return "learner busy" if busy[pid] >= 2 else "idle"
+    stepped = {p for p, n in active.items() if switches(p) > n}
+    if stepped & set(evaluation):
+        return "evaluation"
+    if stepped & set(train):
+        return "rollout"
+    return "update" if cpu_ticks(pid) - learner >= 2 else "idle"  # >= 20 ms of learner CPU in 0.1 s
+
+
+# The kills cycle through these targets (None: a random moment).
+TARGETS = (None, "evaluation", "checkpoint", "update")
 
 
 def metrics_rows(out: Path) -> list[dict]:
     from lerobot_sodp.finetune.metrics import read_metrics
 
     return read_metrics(out / "metrics.csv") if (out / "metrics.csv").exists() else []
+
+
+def same_rows(rows: list[dict], ref_rows: list[dict]) -> int:
+    """How many metrics rows equal the reference's (timing left out; numbers within 1e-4 relative): a resume
+    restores the run exactly, so a killed-and-resumed run should match the uninterrupted one row for row."""
+
+    def same(a: dict, b: dict) -> bool:
+        for k in set(a) | set(b):
+            if k == "env_steps_per_s":
+                continue
+            x, y = a.get(k, ""), b.get(k, "")
+            if x == y:
+                continue
+            try:
+                if not np.isclose(float(x), float(y), rtol=1e-4, atol=1e-6):
+                    return False
+            except ValueError:
+                return False
+        return True
+
+    return sum(same(a, b) for a, b in zip(rows, ref_rows, strict=False))
 
 
 def final_success(out: Path) -> float:
@@ -239,18 +303,21 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             if proc.wait() != 0:
                 raise SystemExit(f"the last rerun failed with exit {proc.returncode}; see {log}")
             break
-        # every third kill waits for a checkpoint write (a staging folder) and kills inside it; the others
-        # kill after a random delay
-        at_checkpoint = len(events) % 3 == 2
+        # the kills cycle through TARGETS: a random delay, or wait (polling) until the run is in the
+        # target phase and kill there; a checkpoint write is caught by its staging folder appearing
+        target = TARGETS[len(events) % len(TARGETS)]
         stale = partial_checkpoints(out)
         delay = rng.uniform(5.0, 5.0 + 0.15 * ref_s)  # start-up is ~5-10 s of it
-        deadline = time.monotonic() + (ref_s if at_checkpoint else delay)
+        deadline = time.monotonic() + (ref_s if target else delay)
         phase = None
         while time.monotonic() < deadline and proc.poll() is None:
-            if at_checkpoint and partial_checkpoints(out) - stale:
+            if target == "checkpoint" and partial_checkpoints(out) - stale:
                 phase = "checkpoint"
                 break
-            time.sleep(0.002 if at_checkpoint else 0.05)
+            if target in ("evaluation", "update") and phase_of(proc.pid, out, started, stale) == target:
+                phase = target
+                break
+            time.sleep(0.002 if target == "checkpoint" else 0.05)
         if proc.poll() is not None:
             if proc.returncode != 0:
                 raise SystemExit(f"rerun {attempt} failed with exit {proc.returncode}; see {log}")
@@ -269,6 +336,7 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             {
                 "kill": len(events) + 1,
                 "after_s": round(time.time() - started, 1),
+                "target": target or "random",
                 "phase": phase,
                 "checkpoint": checkpoint_state(out),
                 "workers_left_after_5s": len(orphans),
@@ -284,6 +352,7 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
         and iterations == [int(r["iteration"]) for r in ref_rows],
         "rows": len(rows),
         "reference_rows": len(ref_rows),
+        "rows_equal_to_reference": same_rows(rows, ref_rows),
         "final_success": final_success(out),
         "reference_success": final_success(ref),
         "reference_s": round(ref_s, 1),
@@ -395,14 +464,16 @@ def report(results: dict) -> str:
     if ft:
         lines += [
             "lerobot-sodp-finetune (sodp_toy_target, save every iteration):",
-            "| kill | after s | doing | checkpoints/last | workers left after 5 s |",
-            "|---|---|---|---|---|",
+            "| kill | after s | target | doing | checkpoints/last | workers left after 5 s |",
+            "|---|---|---|---|---|---|",
         ]
         for e in ft["events"]:
             lines.append(
-                f"| {e['kill']} | {e['after_s']} | {e['phase']} | {e['checkpoint']} | "
-                f"{e['workers_left_after_5s']} |"
+                f"| {e['kill']} | {e['after_s']} | {e.get('target', 'random')} | {e['phase']} | "
+                f"{e['checkpoint']} | {e['workers_left_after_5s']} |"
             )
+        phases = sorted({e["phase"] for e in ft["events"]})
+        lines.append(f"phases killed in: {', '.join(phases)}")
         good = [e for e in ft["events"] if e["checkpoint"] in ("complete", "none")]
         faults += len(ft["events"])
         survived += len(good) if ft["iterations"] else 0
@@ -410,7 +481,9 @@ def report(results: dict) -> str:
         lines += [
             f"reruns with --resume=true: {ft['reruns']}, all succeeded; metrics rows {ft['rows']} "
             f"(reference {ft['reference_rows']}), iterations each once and as the reference: "
-            f"{ft['iterations']}; final eval success {ft['final_success']:.2f} vs reference "
+            f"{ft['iterations']}; rows equal to the reference's (values, timing aside): "
+            f"{ft.get('rows_equal_to_reference', '-')} of {ft['reference_rows']}; final eval success "
+            f"{ft['final_success']:.2f} vs reference "
             f"{ft['reference_success']:.2f} (reference run {ft['reference_s']} s)",
             "",
         ]

@@ -177,19 +177,24 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
 
 
 @pytest.mark.parametrize(
-    ("launcher", "port"),
-    [(["--cpu", "--num_processes=2"], 29633), (["--multi_gpu", "--num_processes=2"], 29634)],
-    ids=["cpu", "multi_gpu"],
+    ("launcher", "port", "task"),
+    [
+        (["--cpu", "--num_processes=2"], 29633, "toy"),
+        (["--multi_gpu", "--num_processes=2"], 29634, "near@0.5,far@-0.5"),
+    ],
+    ids=["cpu", "multi_gpu-two_tasks"],
 )
-def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, port):
+def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, port, task):
     """The issue's `accelerate launch --num_processes=2 --cpu` (accelerate starts one process; the fine-tuner
-    re-runs itself under torch.distributed.run) and accelerate's multi-process launcher, on a CPU machine."""
+    re-runs itself under torch.distributed.run) and accelerate's multi-process launcher, on a CPU machine;
+    the second also fine-tunes one planner on two tasks (each process runs one env of each)."""
     out = tmp_path / "ft"
     res = run_cli(
         [
             "accelerate", "launch", *launcher, f"--main_process_port={port}",
             "-m", "lerobot_sodp.scripts.finetune",
             f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
+            f"--env.task={task}",
             "--finetune.n_envs=2", "--finetune.async_envs=false", "--finetune.total_env_steps=64",
             "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8", "--finetune.n_eval_episodes=2",
             "--policy.device=cpu", f"--output_dir={out}",
@@ -207,3 +212,6 @@ def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, 
     assert (
         rows[0]["phase"] == "seed" and int(rows[0]["episodes"]) == 4 and int(rows[0]["seed_env_steps"]) == 32
     )
+    if "," in task:  # success per task, summed over both processes' envs of that task
+        assert all(rows[0][f"success_rate/{t}"] != "" for t in ("near@0.5", "far@-0.5"))
+        assert rows[-1]["eval_success_rate/far@-0.5"] != ""
