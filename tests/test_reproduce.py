@@ -159,6 +159,7 @@ def test_multitask_report_from_finished_steps(rp, tmp_path):
     held_one = [np.mean([written[f"eval_{r}__heldout"][t]["pc_success"] for t in held]) for r in runs]
     assert f"| one multi-task planner (mean over seeds) | {fmt(held_one)} |" in text
     assert "**one multi-task planner > per-task copies: " in text
+    assert "2,000 env steps per multi-task run, 500 per copy (2,000 for 4 copies)" in text
     assert (tmp_path / "learning_curve_multitask.png").stat().st_size > 1000
     assert (tmp_path / "metrics" / f"{runs[0]}.csv").exists()
     curves = rp.read_results(tmp_path)["extra"]["multitask"]["curves"]
@@ -349,7 +350,8 @@ def _fabricate_outputs(rp, plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
             for it in range(1, 4):
                 per_task = {f"eval_success_rate/{t}": it / 4 for t in tasks if columns}
                 log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it * len(tasks),
-                            "eval_success_rate": 0.5, "reg_updates": 4, **per_task})  # fmt: skip
+                            "seed_env_steps": 2000, "eval_success_rate": 0.5, "reg_updates": 4,
+                            **per_task})  # fmt: skip
         elif kind == "finetune":
             log = MetricsLog(folder / "out" / "metrics.csv")
             reg_updates = 0 if s.name in no_op else 4

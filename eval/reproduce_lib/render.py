@@ -83,14 +83,24 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"{', '.join(p.pretrain_tasks)}; pre-training on the first 50% of each buffer (sub-optimal, "
         "no reward, no task id).",
         f"- Pre-training: `{p.train_command} --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
-        f"multi-task, {p.single_task_steps:,} steps single-task, batch {p.batch_size}.",
-        f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
-        f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; SAC from scratch gets the same "
-        f"{p.ft_env_steps:,} env steps, seeds {', '.join(map(str, p.baseline_seeds))}"
         + (
-            f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
-            if p.ft_env_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
-            else "."
+            f"multi-task, {p.single_task_steps:,} steps single-task"
+            if p.single_task_planners
+            else "multi-task (no single-task planners in this preset)"
+        )
+        + f", batch {p.batch_size}.",
+        f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
+        f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; "
+        + (
+            f"SAC from scratch gets the same {p.ft_env_steps:,} env steps, seeds "
+            f"{', '.join(map(str, p.baseline_seeds))}"
+            + (
+                f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
+                if p.ft_env_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
+                else "."
+            )
+            if p.baseline_seeds
+            else "no SAC-from-scratch baseline in this preset."
         ),
         f"- Success: `lerobot-eval` (deterministic DDIM), {p.eval_episodes} episodes per checkpoint and "
         f"task, seeds from {p.eval_seed}; SAC: its mean action, same episode count and seeds. Cells: mean ± "
@@ -341,6 +351,15 @@ def _multitask(data: dict, p: SimpleNamespace) -> list[str]:
             f"2 standard errors = {within['two_se']:.1f} points).",
         ]
     lines += [f"- {data['verdict']['text']}", ""]
+    seeding = data.get("seed_env_steps")
+    if seeding and seeding["one"] and seeding["copies"]:
+        lines += [
+            "Target-buffer seeding (rollouts of the pre-trained planner before fine-tuning, not in the "
+            "budget; it goes on while a task's buffer is empty, up to `max_init_episodes` per task): "
+            f"{np.mean(seeding['one']):,.0f} env steps per multi-task run, {np.mean(seeding['copies']):,.0f} "
+            f"per copy ({n * np.mean(seeding['copies']):,.0f} for {n} copies).",
+            "",
+        ]
     walls = data["wall_s"]
     if walls["one"] and walls["copies"]:
         lines += [

@@ -323,6 +323,14 @@ def _multitask(plan: Plan) -> dict:
         "within_5": _within(one, copies, p.eval_episodes, 5.0),
         "forgetting": {"pretrained": pretrained_held, "copies": copies_held, "one": one_held},
         "wall_s": walls,
+        "seed_env_steps": {
+            "one": [v for s in runs if (v := _seed_env_steps(plan, s.name)) is not None],
+            "copies": [
+                v
+                for s in plan.find(kind="finetune", planner="multi", variant="bc")
+                if s.meta["task"] in tasks and (v := _seed_env_steps(plan, s.name)) is not None
+            ],
+        },
         "curves": {
             t: [_task_curve(plan, s.name, t, len(tasks)) for s in runs if _metrics_csv(plan, s.name)]
             for t in tasks
@@ -348,6 +356,13 @@ def _within(one: Numbers, copies: Numbers, n_episodes: int, margin: float) -> di
     se = float(np.sqrt(sum(se_of_mean(one[t], n_episodes) ** 2 + se_of_mean(copies[t], n_episodes) ** 2
                            for t in both)) / len(both))  # fmt: skip
     return {"tasks": both, "diff": diff, "two_se": 2 * se, "margin": margin, "holds": diff >= -margin}
+
+
+def _seed_env_steps(plan: Plan, name: str) -> int | None:
+    """Env steps a finished fine-tune run spent seeding its target buffer (its last metrics row)."""
+    path = _metrics_csv(plan, name)
+    rows = read_metrics(path) if path else []
+    return int(rows[-1]["seed_env_steps"] or 0) if rows else None
 
 
 def _task_curve(plan: Plan, name: str, task: str, n_tasks: int) -> list[tuple[float, float]]:
