@@ -485,3 +485,13 @@ def test_metrics_folder_holds_the_reported_runs_only(rp, tmp_path):
     kept = sorted(p.stem for p in (tmp_path / "metrics").glob("*.csv"))
     assert kept == sorted(s.name for s in plan.find(kind="finetune"))
     assert f"metrics/` ({len(kept)} CSV files" in text
+
+
+@pytest.mark.parametrize("preset", ["cpu-small", "cpu-multitask"])
+def test_committed_reports_render_again_unchanged(rp, preset):
+    """The committed results.json of each run preset re-renders to its committed report.md with today's
+    renderer (results.json of an earlier version lacks the newer settings)."""
+    from reproduce_lib.render import render_report
+
+    folder = REPO_ROOT / "eval" / "results" / preset
+    assert render_report(rp.read_results(folder)) == (folder / "report.md").read_text()

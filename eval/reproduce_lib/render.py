@@ -85,7 +85,7 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"- Pre-training: `{p.train_command} --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
         + (
             f"multi-task, {p.single_task_steps:,} steps single-task"
-            if p.single_task_planners
+            if getattr(p, "single_task_planners", True)  # results.json of an earlier version: it had them
             else "multi-task (no single-task planners in this preset)"
         )
         + f", batch {p.batch_size}.",
