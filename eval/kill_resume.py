@@ -13,8 +13,8 @@
    `checkpoint` (a checkpoint staging folder exists), `rollout` (training env workers step: their context
    switches rise), `evaluation` (evaluation env workers do: the workers started after the n_envs training
    ones), `update` (only the learner does), `startup` (before the first metrics row). The kills cycle through
-   targets: a random moment, the next evaluation, the next checkpoint write, the next update; a targeted
-   kill waits (polling) until the run is in that phase, so every phase is hit.
+   targets: a random moment, the next evaluation, the next checkpoint write, the next update, the next
+   rollout; a targeted kill waits (polling) until the run is in that phase, so every phase is hit.
 2. `lerobot-sodp-convert` and 3. `lerobot-sodp-collect --behavior=random`: killed at random moments; after
    each kill nothing is at `--root` (or a whole dataset, if the command had finished); the same command
    then succeeds without `--overwrite`, and the output folder holds the dataset and nothing else.
@@ -238,7 +238,7 @@ def phase_of(pid: int, out: Path, started: float, stale: set[str]) -> str:
 
 
 # The kills cycle through these targets (None: a random moment).
-TARGETS = (None, "evaluation", "checkpoint", "update")
+TARGETS = (None, "evaluation", "checkpoint", "update", "rollout")
 
 
 def metrics_rows(out: Path) -> list[dict]:
@@ -314,7 +314,10 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             if target == "checkpoint" and partial_checkpoints(out) - stale:
                 phase = "checkpoint"
                 break
-            if target in ("evaluation", "update") and phase_of(proc.pid, out, started, stale) == target:
+            if (
+                target in ("evaluation", "update", "rollout")
+                and phase_of(proc.pid, out, started, stale) == target
+            ):
                 phase = target
                 break
             time.sleep(0.002 if target == "checkpoint" else 0.05)

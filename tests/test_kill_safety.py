@@ -139,13 +139,20 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path
     planner = tmp_path / "planner"
     SODPPolicy(make_config()).save_pretrained(planner)
     out = tmp_path / "run"
-    MetricsLog(out / "metrics.csv").append({"phase": "pretrained", "iteration": 0, "env_steps": 0})
 
     def config() -> FinetunePipelineConfig:
         policy = PreTrainedConfig.from_pretrained(planner)
         policy.pretrained_path = planner
         return FinetunePipelineConfig(env=ToyTargetEnvConfig(), policy=policy, output_dir=out, resume=True)
 
+    # killed during start-up, before its output folder existed (found by eval/kill_resume.py), or while empty
+    for state in ("missing", "empty"):
+        if state == "empty":
+            out.mkdir()
+        cfg = config()
+        cfg.validate()
+        assert cfg.resume is False, state
+    MetricsLog(out / "metrics.csv").append({"phase": "pretrained", "iteration": 0, "env_steps": 0})
     cfg = config()
     cfg.validate()
     assert cfg.resume is False

@@ -326,9 +326,11 @@ class FinetunePipelineConfig:
             logger.warning(warning)
         out = Path(self.output_dir)
         if self.resume and not (out / "checkpoints" / "last").exists():
-            if not (out / "metrics.csv").is_file() or any((out / "checkpoints").glob("[0-9]*")):
+            empty = not out.exists() or not any(out.iterdir())  # killed before it wrote anything
+            ours = (out / "metrics.csv").is_file() and not any((out / "checkpoints").glob("[0-9]*"))
+            if not (empty or ours):
                 raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
-            # A run of ours stopped (or killed) before its first checkpoint: nothing to resume, start over.
+            # A run stopped (or killed) before its first checkpoint: nothing to resume, start over.
             logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
             self.resume = False
             self._restarts_in_place = True  # later validations (every process) accept the folder too
