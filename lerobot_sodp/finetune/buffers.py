@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from lerobot_sodp.finetune.tasks import per_task_state
+
 
 class TargetBuffer:
     """Ring buffer of `capacity` pairs; tensors allocated once: obs[k] (capacity, T_o, ...),
@@ -153,12 +155,6 @@ class TaskTargetBuffers:
 
     def load_state_dict(self, state: dict) -> None:
         """Also reads a single `TargetBuffer`'s state (a one-task checkpoint of an earlier version)."""
-        if "tasks" not in state:
-            if len(self.buffers) != 1:
-                raise ValueError("a one-task target buffer cannot be restored into a multi-task run")
-            state = {"tasks": {next(iter(self.buffers)): state}}
-        saved, wanted = sorted(state["tasks"]), sorted(self.buffers)
-        if saved != wanted:
-            raise ValueError(f"the checkpoint's target buffers are of tasks {saved}, this run's {wanted}")
+        states = per_task_state(state, list(self.buffers), "target buffer")
         for t, b in self.buffers.items():
-            b.load_state_dict(state["tasks"][t])
+            b.load_state_dict(states[t])

@@ -42,6 +42,19 @@ def whiten_per_task(x: Tensor, columns: dict[str, Tensor]) -> Tensor:
     return out
 
 
+def per_task_state(state: dict, tasks: list[str], what: str) -> dict:
+    """{task: state} from a per-task container's `state_dict` ({"tasks": {...}}); a one-task run also reads
+    the plain state an earlier version saved. `what` names the container in errors."""
+    if "tasks" not in state:
+        if len(tasks) != 1:
+            raise ValueError(f"a one-task {what} cannot be restored into a multi-task run")
+        return {tasks[0]: state}
+    saved, wanted = sorted(state["tasks"]), sorted(tasks)
+    if saved != wanted:
+        raise ValueError(f"the checkpoint's {what}s are of tasks {saved}, this run's {wanted}")
+    return state["tasks"]
+
+
 class TaskReturnScalers:
     """A `ReturnScaler` per task: each task's rewards are divided by the running std of its own discounted
     return (Meta-World's dense rewards differ in scale between tasks)."""
@@ -73,12 +86,6 @@ class TaskReturnScalers:
 
     def load_state_dict(self, state: dict) -> None:
         """Also reads a single `ReturnScaler`'s state (a one-task checkpoint of an earlier version)."""
-        if "tasks" not in state:
-            if len(self.scalers) != 1:
-                raise ValueError("a one-task return scale cannot be restored into a multi-task run")
-            state = {"tasks": {next(iter(self.scalers)): state}}
-        saved, wanted = sorted(state["tasks"]), sorted(self.scalers)
-        if saved != wanted:
-            raise ValueError(f"the checkpoint's return scales are of tasks {saved}, this run's {wanted}")
+        states = per_task_state(state, list(self.scalers), "return scale")
         for t, s in self.scalers.items():
-            s.load_state_dict(state["tasks"][t])
+            s.load_state_dict(states[t])
