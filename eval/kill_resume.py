@@ -275,15 +275,14 @@ def final_success(out: Path) -> float:
 
 def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict:
     planner = build_planner(work)
-    ref = work / "ft_reference"
-    if not (ref / "checkpoints" / "last").exists():
+    ref = work / f"ft_reference_seed{seed}"  # a kept --work folder reuses the reference of the same seed only
+    timing = work / f"ft_reference_seed{seed}.json"
+    if not (ref / "checkpoints" / "last").exists() or not timing.exists():
         shutil.rmtree(ref, ignore_errors=True)
         start = time.monotonic()
-        run(finetune_cmd(planner, ref, seed), work / "ft_reference.log")
-        ref_s = time.monotonic() - start
-    else:
-        ref_s = json.loads((work / "ft_reference.json").read_text())["wall_s"]
-    (work / "ft_reference.json").write_text(json.dumps({"wall_s": ref_s}))
+        run(finetune_cmd(planner, ref, seed), work / f"ft_reference_seed{seed}.log")
+        timing.write_text(json.dumps({"wall_s": time.monotonic() - start}))
+    ref_s = json.loads(timing.read_text())["wall_s"]
 
     out = work / "ft_killed"
     shutil.rmtree(out, ignore_errors=True)
