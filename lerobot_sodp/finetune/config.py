@@ -41,7 +41,7 @@ class PretrainDatasetConfig:
 class FinetuneConfig:
     # ---- Rollouts
     # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks). With
-    # several tasks env i runs task i % n_tasks, so n_envs must be >= the number of tasks.
+    # several tasks env i runs the (i mod n_tasks)-th task, so n_envs must be >= the number of tasks.
     n_envs: int = 8
     # Fine-tuning budget in environment steps, summed over processes (the target-buffer seeding is extra).
     total_env_steps: int = 150_000
