@@ -27,7 +27,7 @@ from reproduce_lib.plan import (
     heldout_tasks,
 )
 from reproduce_lib.steps import read_done
-from reproduce_lib.verdicts import Numbers, compare, mean_std, ordering_verdicts, se_of_mean
+from reproduce_lib.verdicts import Numbers, Verdict, compare, ordering_verdicts
 
 from lerobot_sodp.finetune.metrics import read_metrics
 
@@ -287,6 +287,9 @@ def _multitask(plan: Plan) -> dict:
     tasks, held = list(p.finetune_tasks), list(heldout_tasks(p))
     multi = plan.planners["multi"]
     copies = {t: v for t, v in finetune_numbers(plan, planner="multi", variant="bc").items() if t in tasks}
+    copy_runs = [
+        s for s in plan.find(kind="finetune", planner="multi", variant="bc") if s.meta["task"] in tasks
+    ]
     runs = plan.find(kind="finetune_multi")
     one: Numbers = {}
     for s in runs:
@@ -301,35 +304,28 @@ def _multitask(plan: Plan) -> dict:
 
     pretrained_held = {t: plan.success(multi.step, t) for t in held}
     copies_held: dict[str, list[float]] = {}  # fine-tuned-on task -> per seed, mean over held-out tasks
-    for s in plan.find(kind="finetune", planner="multi", variant="bc"):
-        if s.meta["task"] in tasks and (v := held_mean(s.name)) is not None:
+    for s in copy_runs:
+        if (v := held_mean(s.name)) is not None:
             copies_held.setdefault(s.meta["task"], []).append(v)
     one_held = [v for s in runs if (v := held_mean(s.name)) is not None]
     walls = {
         "one": [w for s in runs if (w := _wall(plan, s.name))],
-        "copies": [
-            w for s in plan.find(kind="finetune", planner="multi", variant="bc") if (w := _wall(plan, s.name))
-        ],
+        "copies": [w for s in copy_runs if (w := _wall(plan, s.name))],
     }
+    verdict = compare("one multi-task planner > per-task copies", one, copies, p.eval_episodes)
     return {
         "tasks": tasks,
         "heldout": held,
         "pretrained": {t: plan.success(multi.step, t) for t in tasks},
         "copies": copies,
         "one": one,
-        "verdict": compare(
-            "one multi-task planner > per-task copies", one, copies, p.eval_episodes
-        ).to_json(),
-        "within_5": _within(one, copies, p.eval_episodes, 5.0),
+        "verdict": verdict.to_json(),
+        "within_5": _within(verdict, 5.0),
         "forgetting": {"pretrained": pretrained_held, "copies": copies_held, "one": one_held},
         "wall_s": walls,
         "seed_env_steps": {
             "one": [v for s in runs if (v := _seed_env_steps(plan, s.name)) is not None],
-            "copies": [
-                v
-                for s in plan.find(kind="finetune", planner="multi", variant="bc")
-                if s.meta["task"] in tasks and (v := _seed_env_steps(plan, s.name)) is not None
-            ],
+            "copies": [v for s in copy_runs if (v := _seed_env_steps(plan, s.name)) is not None],
         },
         "curves": {
             t: [_task_curve(plan, s.name, t, len(tasks)) for s in runs if _metrics_csv(plan, s.name)]
@@ -338,24 +334,21 @@ def _multitask(plan: Plan) -> dict:
         "copy_curves": {
             t: [
                 eval_curve(read_metrics(path))
-                for s in plan.find(kind="finetune", planner="multi", variant="bc", task=t)
-                if (path := _metrics_csv(plan, s.name)) is not None
+                for s in copy_runs
+                if s.meta["task"] == t and (path := _metrics_csv(plan, s.name)) is not None
             ]
             for t in tasks
         },
     }
 
 
-def _within(one: Numbers, copies: Numbers, n_episodes: int, margin: float) -> dict | None:
-    """Mean-over-tasks difference (one - copies) with its 2-standard-error bound, and whether the goal
-    "within `margin` points or above" holds at the measured mean."""
-    both = [t for t in copies if one.get(t) and copies.get(t)]
-    if not both:
+def _within(verdict: Verdict, margin: float) -> dict | None:
+    """The goal "within `margin` points or above" on `compare`'s mean-over-tasks difference (one - copies)
+    and its 2-standard-error bound; None where nothing was measured."""
+    if verdict.diff is None:
         return None
-    diff = float(np.mean([mean_std(one[t])[0] - mean_std(copies[t])[0] for t in both]))
-    se = float(np.sqrt(sum(se_of_mean(one[t], n_episodes) ** 2 + se_of_mean(copies[t], n_episodes) ** 2
-                           for t in both)) / len(both))  # fmt: skip
-    return {"tasks": both, "diff": diff, "two_se": 2 * se, "margin": margin, "holds": diff >= -margin}
+    return {"tasks": list(verdict.tasks), "diff": verdict.diff, "two_se": verdict.two_se, "margin": margin,
+            "holds": verdict.diff >= -margin}  # fmt: skip
 
 
 def _seed_env_steps(plan: Plan, name: str) -> int | None:

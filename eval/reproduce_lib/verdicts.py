@@ -30,7 +30,7 @@ def mean_std(values: list[float]) -> tuple[float, float | None]:
     return float(arr.mean()), (float(arr.std(ddof=1)) if len(arr) > 1 else None)
 
 
-def se_of_mean(values: list[float], n_episodes: int) -> float:
+def _se_of_mean(values: list[float], n_episodes: int) -> float:
     """Standard error (points) of a task's mean success: the larger of the seed spread's and the binomial one
     over all evaluation episodes, the latter with (successes + 1) / (episodes + 2) so that 0% and 100% still
     carry the uncertainty of a finite evaluation."""
@@ -49,6 +49,8 @@ class Verdict:
     diff: float | None = None
     within_noise: bool | None = None
     failing_tasks: tuple[str, ...] = ()
+    tasks: tuple[str, ...] = ()  # the tasks both sides have (the mean is over these)
+    two_se: float | None = None  # 2 standard errors of the difference, in points
 
     def to_json(self) -> dict:
         """The verdict as results.json keeps it, its text included (the report shows the text)."""
@@ -64,7 +66,7 @@ class Verdict:
 
 def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episodes: int) -> Verdict:
     """Does `better` beat `worse` on the mean over the tasks both have? Per task too, with a noise check:
-    the difference counts as within noise when it is at most 2 standard errors (see se_of_mean). A tie
+    the difference counts as within noise when it is at most 2 standard errors (see _se_of_mean). A tie
     does not hold."""
     tasks = [t for t in (better or {}) if (worse or {}).get(t) and better.get(t)]
     if not tasks:
@@ -73,7 +75,7 @@ def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episode
     b = [mean_std(worse[t])[0] for t in tasks]
     diff = float(np.mean(a) - np.mean(b))
     se = math.sqrt(
-        sum(se_of_mean(better[t], n_episodes) ** 2 + se_of_mean(worse[t], n_episodes) ** 2 for t in tasks)
+        sum(_se_of_mean(better[t], n_episodes) ** 2 + _se_of_mean(worse[t], n_episodes) ** 2 for t in tasks)
     ) / len(tasks)
     noisy = abs(diff) <= 2 * se
     holds = diff > 0
@@ -92,7 +94,7 @@ def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episode
         f"**{claim}: {verdict}** on the mean over {len(tasks)} task(s): "
         f"{np.mean(a):.1f}% vs {np.mean(b):.1f}% ({diff:+.1f} points, {noise}).{where} Per task: {per_task}."
     )
-    return Verdict(claim, holds, text, diff, noisy, failing)
+    return Verdict(claim, holds, text, diff, noisy, failing, tuple(tasks), 2 * se)
 
 
 def ordering_verdicts(main: dict[str, Numbers], n_episodes: int) -> list[Verdict]:
