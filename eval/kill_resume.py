@@ -95,20 +95,17 @@ def switches(pid: int) -> int:
 
 
 def cpu_ticks(pid: int) -> int:
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return int(fields[11]) + int(fields[12])  # utime + stime
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return 0
+    fields = _stat(pid)
+    return int(fields[11]) + int(fields[12]) if len(fields) > 12 else 0  # utime + stime
 
 
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        return state != "Z"
-    except (ProcessLookupError, FileNotFoundError):
+    except ProcessLookupError:
         return False
+    fields = _stat(pid)
+    return bool(fields) and fields[0] != "Z"
 
 
 def run(cmd: list[str], log: Path, timeout: float = 1800) -> None:
