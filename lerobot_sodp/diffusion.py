@@ -80,6 +80,7 @@ class NoiseSchedule:
         sampling, the chain's log-probs and the KL regulariser share, as diffusers' schedulers keep one
         `step()`."""
         abar_t, abar_prev = self.abar(t), self.abar(t_prev)
+        eps = eps.float()  # a bf16 denoiser's output: the step itself is computed in fp32
         x0 = (x_t - math.sqrt(1.0 - abar_t) * eps) / math.sqrt(abar_t)  # eq. 12, "predicted x_0"
         if self.clip_sample:
             x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
@@ -88,6 +89,27 @@ class NoiseSchedule:
         direction = math.sqrt(max(1.0 - abar_prev - sigma**2, 0.0)) * eps  # eq. 12, "direction to x_t"
         mean = math.sqrt(abar_prev) * x0 + direction
         return mean, max(sigma, min_std)
+
+    def pair_distribution(
+        self, eps: Tensor, x_t: Tensor, t: Tensor, t_prev: Tensor, eta: float, min_std: float
+    ) -> tuple[Tensor, Tensor]:
+        """`step_distribution` for a batch of (state, step) pairs, each at its own (t, t_prev) (B,): the mean
+        (B, H, A) and the std (B, 1, 1), so that one denoiser call evaluates many denoising steps at once.
+        The same formulas, in fp32 whatever the denoiser's precision."""
+        view = (-1, *([1] * (x_t.ndim - 1)))
+        table = self.alphas_cumprod.to(x_t.device)
+        abar_t = table[t].view(view)
+        clean = t_prev < 0  # the last step ends at a^0, where abar = 1
+        abar_prev = torch.where(clean, 1.0, table[t_prev.clamp(min=0)]).view(view)
+        eps = eps.float()
+        x0 = (x_t - (1.0 - abar_t).sqrt() * eps) / abar_t.sqrt()
+        if self.clip_sample:
+            x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
+        variance = ((1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)).clamp(min=0.0)
+        sigma = eta * variance.sqrt()
+        direction = (1.0 - abar_prev - sigma**2).clamp(min=0.0).sqrt() * eps
+        mean = abar_prev.sqrt() * x0 + direction
+        return mean, sigma.clamp(min=min_std)
 
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""
@@ -116,13 +138,24 @@ def diffusion_loss(
     return (pred - noise).pow(2).flatten(1).mean(dim=1)
 
 
-def gaussian_log_prob(x: Tensor, mean: Tensor, std: float, mask: Tensor | None = None) -> Tensor:
+def gaussian_log_prob(
+    x: Tensor,
+    mean: Tensor,
+    std: float | Tensor,
+    mask: Tensor | None = None,
+    clamp: tuple[float | None, float | None] | None = None,
+) -> Tensor:
     """log N(x; mean, std^2 I) summed over all but the batch dimension: (B,).
 
-    `mask` (broadcastable to x[0], e.g. (H, 1)) keeps only some dims in the sum: the executed actions of a
-    chunk, whose probability is what the env's reward is evidence about (DPPO)."""
+    `std` is a number or one per sample (broadcastable to x). `mask` (broadcastable to x[0], e.g. (H, 1))
+    keeps only some dims in the sum: the executed actions of a chunk, whose probability is what the env's
+    reward is evidence about (DPPO). `clamp` = (min, max) bounds each element's log-density before the sum
+    (DPPO's guard: one far-off dimension cannot blow up a ratio)."""
     z = (x - mean) / std
-    log_p = -0.5 * z.pow(2) - math.log(std) - 0.5 * _LOG_2PI
+    log_std = torch.log(std) if isinstance(std, Tensor) else math.log(std)
+    log_p = -0.5 * z.pow(2) - log_std - 0.5 * _LOG_2PI
+    if clamp is not None and (clamp[0] is not None or clamp[1] is not None):
+        log_p = log_p.clamp(min=clamp[0], max=clamp[1])
     if mask is not None:
         log_p = log_p * mask
     return log_p.flatten(1).sum(dim=1)
@@ -153,11 +186,15 @@ def sample(
     generator: torch.Generator | None = None,
     record_chain: bool = False,
     log_prob_mask: Tensor | None = None,
+    noise_clip: float | None = None,
+    log_prob_clamp: tuple[float | None, float | None] | None = None,
 ) -> ChainSample:
     """Run the reverse chain from a^K ~ N(0, I). With eta = min_std = 0 it is deterministic DDIM.
 
     `record_chain=True` keeps every intermediate a^k and the per-step log-probs, which the fine-tuner stores;
-    `log_prob_mask` restricts those log-probs to some dims (`gaussian_log_prob`).
+    `log_prob_mask` restricts those log-probs to some dims and `log_prob_clamp` bounds each element of them
+    (`gaussian_log_prob`). `noise_clip` clips each step's standard-normal noise to [-c, c] (DPPO's guard: no
+    sampled step lands where the density, and so the PPO ratio, is extreme).
     """
     batch = cond.shape[0]
     x = noise if noise is not None else torch.randn((batch, *shape), generator=generator, device=cond.device)
@@ -169,13 +206,15 @@ def sample(
         mean, std = schedule.step_distribution(eps_fn(x, t, cond), x, t, t_prev, eta, min_std)
         if std > 0:
             z = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            if noise_clip is not None:
+                z = z.clamp(-noise_clip, noise_clip)
             x = mean + std * z
         else:
             x = mean
         if record_chain:
             chain.append(x)
             if stochastic:
-                log_probs.append(gaussian_log_prob(x, mean, std, log_prob_mask))
+                log_probs.append(gaussian_log_prob(x, mean, std, log_prob_mask, log_prob_clamp))
     if not record_chain:
         return ChainSample(chain=x.unsqueeze(1), log_probs=None, timesteps=steps)
     return ChainSample(
@@ -195,8 +234,10 @@ def chain_log_probs(
     min_std: float,
     step_indices: list[int] | None = None,
     log_prob_mask: Tensor | None = None,
+    log_prob_clamp: tuple[float | None, float | None] | None = None,
 ) -> Tensor:
-    """Re-compute log pi_theta(a^{k-1} | a^k, s) of a stored chain (B, S+1, H, A) under the current weights.
+    """Re-compute log pi_theta(a^{k-1} | a^k, s) of a stored chain (B, S+1, H, A) under the current weights,
+    one denoiser call per step (`pair_log_probs` evaluates many steps in one call).
 
     `step_indices` restricts the computation to some steps (the fine-tuned last K'), `log_prob_mask` to some
     dims; returns (B, len(steps)).
@@ -212,5 +253,27 @@ def chain_log_probs(
         t, t_prev = pairs[i]
         x_t = chain[:, i]
         mean, std = schedule.step_distribution(eps_fn(x_t, t, cond), x_t, t, t_prev, eta, min_std)
-        out.append(gaussian_log_prob(chain[:, i + 1], mean, std, log_prob_mask))
+        out.append(gaussian_log_prob(chain[:, i + 1], mean, std, log_prob_mask, log_prob_clamp))
     return torch.stack(out, dim=1)
+
+
+def pair_log_probs(
+    eps_fn_batched: Callable[[Tensor, Tensor, Tensor], Tensor],
+    cond: Tensor,
+    x_t: Tensor,
+    x_next: Tensor,
+    t: Tensor,
+    t_prev: Tensor,
+    schedule: NoiseSchedule,
+    eta: float,
+    min_std: float,
+    log_prob_mask: Tensor | None = None,
+    log_prob_clamp: tuple[float | None, float | None] | None = None,
+) -> Tensor:
+    """log pi_theta(x_next | x_t, s) of B (state, denoising step) pairs in one denoiser call: pair b is the
+    step t[b] -> t_prev[b] of some stored chain, with its condition cond[b]. Equal to `chain_log_probs` on
+    the same steps; batching them is what makes the fine-tuner's update one call per minibatch (DPPO)."""
+    if max(eta, min_std) <= 0:
+        raise ValueError("log-probs need a stochastic sampler: set eta > 0 or min_std > 0")
+    mean, std = schedule.pair_distribution(eps_fn_batched(x_t, t, cond), x_t, t, t_prev, eta, min_std)
+    return gaussian_log_prob(x_next, mean, std, log_prob_mask, log_prob_clamp)

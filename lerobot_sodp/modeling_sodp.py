@@ -136,15 +136,20 @@ class SODPPlanner(nn.Module):
         return out.actions
 
     def sample_chain(
-        self, cond: Tensor, generator: torch.Generator | None = None, log_prob_mask: Tensor | None = None
+        self,
+        cond: Tensor,
+        generator: torch.Generator | None = None,
+        log_prob_mask: Tensor | None = None,
+        noise_clip: float | None = None,
+        log_prob_clamp: tuple[float | None, float | None] | None = None,
     ) -> ChainSample:
         """The stochastic sampler (chain_eta, std floor chain_min_std): the chain a^K..a^0 and per-step
-        log-probs (over the dims `log_prob_mask` keeps, all by default)."""
+        log-probs (over the dims `log_prob_mask` keeps, all by default; `diffusion.sample` for the guards)."""
         cfg = self.config
         return diffusion.sample(
             self.eps, cond, self.schedule, shape=self.chunk_shape, num_steps=cfg.num_inference_steps,
             eta=cfg.chain_eta, min_std=cfg.chain_min_std, generator=generator, record_chain=True,
-            log_prob_mask=log_prob_mask,
+            log_prob_mask=log_prob_mask, noise_clip=noise_clip, log_prob_clamp=log_prob_clamp,
         )  # fmt: skip
 
     def chain_log_probs(
@@ -153,12 +158,31 @@ class SODPPlanner(nn.Module):
         chain: Tensor,
         step_indices: list[int] | None = None,
         log_prob_mask: Tensor | None = None,
+        log_prob_clamp: tuple[float | None, float | None] | None = None,
     ) -> Tensor:
         """Per-step log-probs (B, S) of a stored chain under the current weights."""
         cfg = self.config
         return diffusion.chain_log_probs(
             self.eps, cond, chain, self.schedule, num_steps=cfg.num_inference_steps, eta=cfg.chain_eta,
             min_std=cfg.chain_min_std, step_indices=step_indices, log_prob_mask=log_prob_mask,
+            log_prob_clamp=log_prob_clamp,
+        )  # fmt: skip
+
+    def pair_log_probs(
+        self,
+        cond: Tensor,
+        x_t: Tensor,
+        x_next: Tensor,
+        t: Tensor,
+        t_prev: Tensor,
+        log_prob_mask: Tensor | None = None,
+        log_prob_clamp: tuple[float | None, float | None] | None = None,
+    ) -> Tensor:
+        """log-probs (B,) of B (state, denoising step) pairs, each at its own step, in one denoiser call."""
+        cfg = self.config
+        return diffusion.pair_log_probs(
+            self.eps_batched, cond, x_t, x_next, t, t_prev, self.schedule, eta=cfg.chain_eta,
+            min_std=cfg.chain_min_std, log_prob_mask=log_prob_mask, log_prob_clamp=log_prob_clamp,
         )  # fmt: skip
 
 

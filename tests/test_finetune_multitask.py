@@ -125,7 +125,7 @@ def test_two_task_finetune_runs_each_task_on_its_envs_and_logs_per_task(pretrain
         tmp_path / "run",
         reg="bc",
         n_envs=4,
-        total_env_steps=64,
+        total_env_steps=96,  # 64 of seeding (4 episodes per task on 4 envs), then fine-tuning
         n_init_episodes=4,
         eval_freq=1,
         n_eval_episodes=2,

@@ -202,10 +202,21 @@ def test_kl_regulariser_is_zero_at_the_reference_and_pulls_back_after_drift(poli
     chain = FineTunedChain(policy.model)
     obs = _obs(4, policy)
     chains, _ = chain.sample(obs)
-    kl0 = obj.step_kl_to_reference(policy.model, chain.frozen, obs, chains, chain.ft_indices)
+    # every (sample, fine-tuned step) pair, as the update's minibatches hold them
+    n_ft = len(chain.ft_indices)
+    sample_of, k = torch.arange(4).repeat_interleave(n_ft), torch.arange(n_ft).repeat(4)
+    pair_obs = {key: v[sample_of] for key, v in obs.items()}
+    x_t = chains[sample_of, torch.tensor(chain.ft_indices)[k]]
+
+    def pair_kl():
+        return obj.pair_kl_to_reference(
+            policy.model, chain.frozen, pair_obs, x_t, chain.step_t[k], chain.step_t_prev[k]
+        )
+
+    kl0 = pair_kl()
     assert kl0.item() == pytest.approx(0.0, abs=1e-8)
     _perturb(policy.model)
-    kl = obj.step_kl_to_reference(policy.model, chain.frozen, obs, chains, chain.ft_indices)
+    kl = pair_kl()
     assert kl.item() > 0
     # its scale: a mean per action dim and per denoising step, like the PPO term and L_BC
     cfg = policy.config

@@ -52,6 +52,7 @@ def make_cfg(
         lr=1e-4,
         torch_threads=1,
         critic_warmup_iterations=0,
+        ddim_steps=None,  # the toy planner's own 10 steps (its tests' outcomes are tuned to them)
     )
     env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
     return FinetunePipelineConfig(
@@ -105,7 +106,8 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         row = trainer.iterate()
         segs = episode_segments(trainer.storage.dones, trainer.storage.chunk_success)
         expected = sum(stop - start for _, start, stop, success, _ in segs if success)
-        assert row["phase"] == "seed" and row["env_steps"] == 0 and row["seed_env_steps"] > 0
+        # seeding env steps are part of the budget, and said apart
+        assert row["phase"] == "seed" and row["env_steps"] == row["seed_env_steps"] > 0
         assert any(s[3] for s in segs) and not all(s[3] for s in segs), "need a mix of outcomes"
         assert len(trainer.target) == expected
         while trainer._seeding():
@@ -162,6 +164,11 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
         obs = {k: v[:, 0] for k, v in st.obs.items()}
         chains = st.chains[:, 0]
         adv = torch.randn(chains.shape[0])
+        # the update's minibatch: every (chunk, fine-tuned step) pair of env 0
+        n_ft = len(trainer.chain.ft_indices)
+        chunk, k = torch.arange(len(chains)).repeat_interleave(n_ft), torch.arange(n_ft).repeat(len(chains))
+        pair_obs = {key: v[chunk] for key, v in obs.items()}
+        x_t = chains[chunk, torch.tensor(trainer.chain.ft_indices)[k]]
 
         def ppo():
             return (
@@ -169,7 +176,7 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
             ).mean()
 
         g_none = _grads(trainer, ppo())
-        reg_loss = trainer.regulariser(obs, chains)
+        reg_loss = trainer.regulariser(pair_obs, x_t, k)
         assert reg_loss is not None and math.isfinite(reg_loss.item()) and reg_loss.item() > 0
         g_reg = _grads(trainer, ppo() + reg_loss)
         assert not torch.allclose(g_none, g_reg, atol=1e-7)
@@ -177,7 +184,7 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
         trainer.close()
     none = Finetuner(make_cfg(pretrained, tmp_path / "none", reg="none"))
     try:
-        assert none.regulariser({}, torch.zeros(1)) is None
+        assert none.regulariser({}, None, None) is None
     finally:
         none.close()
 
@@ -486,9 +493,11 @@ def test_reg_timing_after_takes_the_regulariser_steps_after_the_ppo_epochs(pretr
             )
             adv, ret, _ = trainer.advantages(st)
             stats[timing] = trainer.update(st, adv, ret)
+            n_ft = len(trainer.chain.ft_indices)
         finally:
             trainer.close()
-    minibatches = 2 * math.ceil(8 / 16)  # 2 epochs over 2 chunks x 4 envs in minibatches of 16
+    # 2 epochs over the (chunk, step) pairs of 2 chunks x 4 envs, in minibatches of 16 pairs
+    minibatches = 2 * math.ceil(8 * n_ft / 16)
     # joint: one step per minibatch with PPO + BC + critic; after: the PPO/critic steps, then as many BC steps
     assert stats["joint"]["updates"] == minibatches and stats["joint"]["reg_updates"] == minibatches
     assert stats["after"]["updates"] == 2 * minibatches and stats["after"]["reg_updates"] == minibatches

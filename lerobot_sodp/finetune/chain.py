@@ -1,10 +1,11 @@
-"""Which network runs which denoising step (as DPPO makes explicit).
+"""Which network runs which denoising step (as DPPO makes explicit), and the log-probs PPO needs of them.
 
 `model` (the policy's SODPPlanner) is the fine-tuned copy; `frozen` is the pre-trained planner, never
 updated. With `ft_denoising_steps = K'`, the first S - K' steps of the S-step chain run `frozen` and only the
 last K' run (and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl`
 regulariser. `log_prob_mask` (H, 1) keeps only some steps of the chunk in the log-probs (the fine-tuner's
-default: the executed ones, the only ones the reward is evidence about).
+default: the executed ones, the only ones the reward is evidence about). `noise_clip` and `log_prob_clamp`
+are DPPO's guards (`diffusion.sample`); `precision` is the denoiser's (`finetune/precision.py`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 from torch import Tensor
 
 from lerobot_sodp import diffusion
+from lerobot_sodp.finetune.precision import autocast
 from lerobot_sodp.modeling_sodp import SODPPlanner
 
 
@@ -25,9 +27,15 @@ class FineTunedChain:
         ft_denoising_steps: int | None = None,
         frozen: SODPPlanner | None = None,
         log_prob_mask: Tensor | None = None,
+        noise_clip: float | None = None,
+        log_prob_clamp: tuple[float | None, float | None] | None = None,
+        precision: str = "fp32",
     ):
         self.model = model
         self.log_prob_mask = log_prob_mask
+        self.noise_clip = noise_clip
+        self.log_prob_clamp = log_prob_clamp
+        self.precision = precision
         self.num_steps = model.config.num_inference_steps
         k_ft = self.num_steps if ft_denoising_steps is None else ft_denoising_steps
         if not 1 <= k_ft <= self.num_steps:
@@ -38,45 +46,78 @@ class FineTunedChain:
         # Step indices of the chain (0 = the noisiest step a^K -> a^{K-1}) that the fine-tuned copy runs.
         self.ft_indices = list(range(self.num_steps - k_ft, self.num_steps))
         self.frozen = (frozen if frozen is not None else copy.deepcopy(model)).requires_grad_(False).eval()
+        pairs = model.schedule.step_pairs(self.num_steps)
+        device = next(model.parameters()).device
+        # (t, t_prev) of each fine-tuned step by its position 0..K'-1 (the storage's log-prob column).
+        self.step_t = torch.tensor([pairs[i][0] for i in self.ft_indices], device=device)
+        self.step_t_prev = torch.tensor([pairs[i][1] for i in self.ft_indices], device=device)
 
     @property
     def n_frozen_steps(self) -> int:
         return self.num_steps - len(self.ft_indices)
 
+    @property
+    def device(self) -> torch.device:
+        return self.step_t.device
+
+    def autocast(self):
+        return autocast(self.device, self.precision)
+
     @torch.no_grad()
     def sample(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K')."""
-        cond = self.model.encode(obs)
-        if self.n_frozen_steps == 0:
-            out = self.model.sample_chain(cond, log_prob_mask=self.log_prob_mask)
-            return out.chain, out.log_probs
-        cfg = self.model.config
-        frozen_cond = self.frozen.encode(obs)
-        frozen_timesteps = set(self.model.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
+        with self.autocast():
+            cond = self.model.encode(obs)
+            if self.n_frozen_steps == 0:
+                out = self.model.sample_chain(
+                    cond, log_prob_mask=self.log_prob_mask, noise_clip=self.noise_clip,
+                    log_prob_clamp=self.log_prob_clamp,
+                )  # fmt: skip
+                return out.chain, out.log_probs
+            cfg = self.model.config
+            frozen_cond = self.frozen.encode(obs)
+            frozen_timesteps = set(self.model.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
 
-        def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
-            if t in frozen_timesteps:
-                return self.frozen.eps(x, t, frozen_cond)
-            return self.model.eps(x, t, cond)
+            def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
+                if t in frozen_timesteps:
+                    return self.frozen.eps(x, t, frozen_cond)
+                return self.model.eps(x, t, cond)
 
-        out = diffusion.sample(
-            eps,
-            cond,
-            self.model.schedule,
-            shape=self.model.chunk_shape,
-            num_steps=self.num_steps,
-            eta=cfg.chain_eta,
-            min_std=cfg.chain_min_std,
-            record_chain=True,
-            log_prob_mask=self.log_prob_mask,
-        )
+            out = diffusion.sample(
+                eps,
+                cond,
+                self.model.schedule,
+                shape=self.model.chunk_shape,
+                num_steps=self.num_steps,
+                eta=cfg.chain_eta,
+                min_std=cfg.chain_min_std,
+                record_chain=True,
+                log_prob_mask=self.log_prob_mask,
+                noise_clip=self.noise_clip,
+                log_prob_clamp=self.log_prob_clamp,
+            )
         return out.chain, out.log_probs[:, self.ft_indices]
 
     def log_probs(self, obs: dict[str, Tensor], chain: Tensor) -> Tensor:
-        """log pi_theta at the fine-tuned steps (B, K') under the current weights (with grad)."""
-        return self.model.chain_log_probs(
-            self.model.encode(obs), chain, step_indices=self.ft_indices, log_prob_mask=self.log_prob_mask
-        )
+        """log pi_theta at the fine-tuned steps (B, K') of whole chains, one denoiser call per step (with
+        grad; the reference that `pair_log_probs` equals)."""
+        with self.autocast():
+            cond = self.model.encode(obs)
+            return self.model.chain_log_probs(
+                cond, chain, step_indices=self.ft_indices, log_prob_mask=self.log_prob_mask,
+                log_prob_clamp=self.log_prob_clamp,
+            )  # fmt: skip
+
+    def pair_log_probs(self, obs: dict[str, Tensor], x_t: Tensor, x_next: Tensor, step: Tensor) -> Tensor:
+        """log pi_theta (B,) of B (state, fine-tuned step) pairs in one denoiser call (with grad): pair b is
+        the step at position step[b] (0..K'-1) from x_t[b] to x_next[b], observed obs[b]."""
+        step = step.to(self.device)
+        with self.autocast():
+            cond = self.model.encode(obs)
+            return self.model.pair_log_probs(
+                cond, x_t, x_next, self.step_t[step], self.step_t_prev[step],
+                log_prob_mask=self.log_prob_mask, log_prob_clamp=self.log_prob_clamp,
+            )  # fmt: skip
 
     @property
     def log_prob_dims(self) -> int:

@@ -18,6 +18,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
+from lerobot_sodp.finetune.precision import PRECISIONS
 from lerobot_sodp.finetune.tasks import assign_tasks
 
 OBJECTIVES = ("ppo", "bc_only")
@@ -43,7 +44,8 @@ class FinetuneConfig:
     # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks). With
     # several tasks env i runs the (i mod n_tasks)-th task, so n_envs must be >= the number of tasks.
     n_envs: int = 8
-    # Fine-tuning budget in environment steps, summed over processes (the target-buffer seeding is extra).
+    # Budget in environment steps, summed over processes: every env step of the run counts, the target-buffer
+    # seeding rollouts included, so that runs with and without a target buffer interact with the env alike.
     total_env_steps: int = 150_000
     # Chunks per env per iteration; None = one full episode (ceil(episode_length / n_action_steps)).
     n_steps: int | None = None
@@ -65,6 +67,22 @@ class FinetuneConfig:
     # Divide rewards by the running std of the discounted return (DPPO), so the critic's targets stay near
     # unit size whatever the env's reward scale.
     running_reward_scale: bool = True
+
+    # ---- Denoising chain
+    # DDIM steps of the chain that is sampled and fine-tuned (the checkpoint then runs this many at inference
+    # too); fewer than pre-training used costs proportionally less in the rollout and the update (DPPO
+    # fine-tunes 5). None = the planner's own num_inference_steps.
+    ddim_steps: int | None = 5
+    # Precision of the denoiser's forward in the rollout's sampler and the update: `bf16` autocast (weights,
+    # optimizer state, log-probs and losses stay fp32), `fp32`, or `auto` = bf16 where the device multiplies
+    # bf16 natively (CUDA with bf16; CPUs with AMX or AVX512-BF16), else fp32. Evaluation is always fp32.
+    precision: str = "auto"
+    # The training sampler's standard-normal noise is clipped to [-noise_clip, noise_clip] at every step
+    # (DPPO's guard against extreme samples and ratios); None = no clip.
+    noise_clip: float | None = 3.0
+    # Floor of each action dimension's log-density in the PPO ratio, old and new alike (DPPO's guard: one
+    # far-off dimension cannot blow up a ratio); None = no floor.
+    logprob_min: float | None = -5.0
 
     # ---- Objective
     # `ppo`: clipped surrogate over the denoising chain + regulariser; `bc_only`: the regulariser alone.
@@ -104,14 +122,16 @@ class FinetuneConfig:
     ft_denoising_steps: int | None = None
     # Passes over each iteration's rollout batch.
     update_epochs: int = 10
-    # Rollout samples (chunks) per gradient step.
-    minibatch_size: int = 250
+    # (Chunk, fine-tuned denoising step) pairs per gradient step (DPPO's minibatches): the pairs of an
+    # iteration are shuffled together and each minibatch is evaluated in one denoiser call.
+    minibatch_size: int = 1250
     # Adam learning rate of the planner.
     lr: float = 1e-4
     # Gradient-norm clip, applied to the planner and to the critic apart (a large critic gradient must not
     # shrink the planner's step).
     max_grad_norm: float = 1.0
-    # Stop an iteration's epochs early when approx-KL exceeds this (None = never).
+    # KL control: the update stops (this and the remaining epochs) at the first minibatch whose approx-KL to
+    # the rollout's policy exceeds this, before its gradient step (None = never).
     target_kl: float | None = None
 
     # ---- Regulariser (SODP's contribution is `bc`)
@@ -124,7 +144,8 @@ class FinetuneConfig:
     # `after`: it takes as many steps of its own after the PPO epochs, so that it does not move the policy
     # inside PPO's trust region.
     reg_timing: str = "joint"
-    # Samples per regulariser batch (bc and pretrain); None = minibatch_size.
+    # Chunks per regulariser batch (bc and pretrain); None = the chunks of a PPO minibatch (minibatch_size /
+    # the number of fine-tuned denoising steps).
     reg_batch_size: int | None = None
     # Rollouts of the pre-trained planner per task that seed the target buffer (successful ones are kept);
     # 0 = none.
@@ -208,6 +229,14 @@ class FinetuneConfig:
                 raise ValueError(f"--finetune.{name} must be in [0, 1], got {getattr(self, name)}.")
         if self.ft_denoising_steps is not None and self.ft_denoising_steps < 1:
             raise ValueError(f"--finetune.ft_denoising_steps must be >= 1, got {self.ft_denoising_steps}.")
+        if self.ddim_steps is not None and self.ddim_steps < 1:
+            raise ValueError(f"--finetune.ddim_steps must be >= 1, got {self.ddim_steps}.")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--finetune.precision must be one of {PRECISIONS}, got '{self.precision}'.")
+        if self.noise_clip is not None and self.noise_clip <= 0:
+            raise ValueError(f"--finetune.noise_clip must be > 0 (or None), got {self.noise_clip}.")
+        if self.target_kl is not None and self.target_kl <= 0:
+            raise ValueError(f"--finetune.target_kl must be > 0 (or None), got {self.target_kl}.")
 
     @property
     def uses_ppo(self) -> bool:
@@ -307,6 +336,19 @@ class FinetunePipelineConfig:
                 "> 0: PPO needs the log-prob of the last step, whose DDIM variance is 0; got "
                 f"{self.policy.chain_min_std}."
             )
+        ddim, train_steps = self.finetune.ddim_steps, self.policy.num_train_timesteps
+        if ddim is not None and not 1 <= ddim <= train_steps:
+            raise ValueError(
+                f"--finetune.ddim_steps must be in [1, num_train_timesteps={train_steps}] of the planner, "
+                f"got {ddim}."
+            )
+        steps = self.chain_steps
+        k_ft = self.finetune.ft_denoising_steps
+        if k_ft is not None and k_ft > steps:
+            raise ValueError(
+                f"--finetune.ft_denoising_steps={k_ft} exceeds the chain's {steps} DDIM steps "
+                "(--finetune.ddim_steps, or the planner's num_inference_steps)."
+            )
         if self.output_dir is None:
             raise ValueError("Give --output_dir=<run folder>.")
         planner = f"--policy.path={self.policy.pretrained_path}"
@@ -321,7 +363,7 @@ class FinetunePipelineConfig:
             )
         if self.push_to_hub and not self.repo_id:
             raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
-        warning = partial_chain_bc_warning(self.finetune, self.policy.num_inference_steps)
+        warning = partial_chain_bc_warning(self.finetune, steps)
         if warning:
             logger.warning(warning)
         out = Path(self.output_dir)
@@ -344,6 +386,11 @@ class FinetunePipelineConfig:
                 f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
                 "or choose a new folder."
             )
+
+    @property
+    def chain_steps(self) -> int:
+        """DDIM steps of the fine-tuned chain: --finetune.ddim_steps, else the planner's own."""
+        return self.finetune.ddim_steps or self.policy.num_inference_steps
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:

@@ -8,9 +8,9 @@ from dataclasses import asdict, dataclass, fields
 @dataclass
 class RunCounters:
     iteration: int = 0  # seeding + fine-tune iterations done
-    train_iterations: int = 0  # fine-tune iterations done (critic warm-up included)
-    env_steps: int = 0  # fine-tune env steps, summed over processes: the budget
-    seed_env_steps: int = 0  # env steps of the target-buffer seeding, counted apart
+    train_iterations: int = 0  # fine-tune (not seeding) iterations done, critic warm-up included
+    env_steps: int = 0  # every env step of the run, seeding included, summed over processes: the budget
+    seed_env_steps: int = 0  # of env_steps, those of the target-buffer seeding
     seed_episodes: int = 0  # this process's seeding episodes
     env_restarts: int = 0  # crashed or hung env workers restarted
     skipped_updates: int = 0  # minibatch steps skipped for a non-finite loss or gradient

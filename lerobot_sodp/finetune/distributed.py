@@ -23,6 +23,10 @@ class Processes:
             return float(value)
         return float(self.acc.reduce(torch.tensor(float(value), device=self.device), reduction="sum").item())
 
+    def mean(self, value: float) -> float:
+        """`value` averaged over processes (a decision every process then takes alike)."""
+        return self.sum(value) / self.world
+
     def all_finite(self, loss: Tensor) -> bool:
         """True only when the loss is finite on every process (so all of them skip the step together)."""
         finite = torch.tensor(float(torch.isfinite(loss.detach()).all()), device=self.device)

@@ -33,6 +33,7 @@ COLUMNS = (
     "critic_warmup",
     "updates",
     "reg_updates",
+    "kl_stop",
     "skipped_updates",
     "target_buffer_size",
     "target_buffer_episodes",

@@ -9,6 +9,7 @@ denoising step), so that lambda weighs them alike.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -40,17 +41,19 @@ def ppo_loss(
     log_prob_scale: float = 1.0,
     step_weights: Tensor | None = None,
 ) -> tuple[Tensor, dict]:
-    """Clipped surrogate E_t mean_k max(-A_tk rho_k, -A_tk clip(rho_k, 1-eps_k, 1+eps_k)).
+    """Clipped surrogate E max(-A rho, -A clip(rho, 1-eps, 1+eps)) over (chunk, denoising step) pairs.
 
-    new/old_log_probs: (B, K') per fine-tuned denoising step; advantages: (B,), shared by all steps of a
-    chunk, times `step_weights` (K',) when given; `clip_eps` a number or one per step (K',).
-    Averaging over k (instead of the paper's sum) keeps the learning rate independent of K'.
+    Either laid out per chunk: new/old_log_probs (B, K'), one per fine-tuned denoising step, advantages (B,)
+    shared by the steps of a chunk, `clip_eps` a number or one per step (K',); or as a flat batch of pairs:
+    new/old_log_probs (M,), advantages (M,), `clip_eps` a number or one per pair (M,). `step_weights` (one per
+    step, or per pair) multiply the advantages. The mean over pairs (instead of the paper's sum over k) keeps
+    the learning rate independent of K', and makes both layouts the same loss on the same pairs.
     `log_prob_scale` multiplies the log-ratio: 1 / (number of dims) makes it the per-dimension mean log-ratio
     of the chunk (DPPO's choice), so that `clip_eps` bounds a per-dimension ratio.
     """
     log_ratio = (new_log_probs - old_log_probs) * log_prob_scale
     ratio = log_ratio.exp()
-    adv = advantages.unsqueeze(1)
+    adv = advantages.unsqueeze(-1) if advantages.ndim < ratio.ndim else advantages
     if step_weights is not None:
         adv = adv * step_weights.to(adv.device)
     eps = torch.as_tensor(clip_eps, dtype=ratio.dtype, device=ratio.device)
@@ -74,33 +77,29 @@ def bc_loss(model: SODPPlanner, obs: dict[str, Tensor], chunks: Tensor) -> Tenso
     return model.loss(obs, chunks)
 
 
-def step_kl_to_reference(
-    model: SODPPlanner, ref: SODPPlanner, obs: dict[str, Tensor], chain: Tensor, step_indices: list[int]
+def pair_kl_to_reference(
+    model: SODPPlanner,
+    ref: SODPPlanner,
+    obs: dict[str, Tensor],
+    x_t: Tensor,
+    t: Tensor,
+    t_prev: Tensor,
+    autocast=None,
 ) -> Tensor:
-    """Per-step Gaussian KL(pi_theta || pi_ref), a mean per action dimension over samples and fine-tuned steps
-    (the scale of the PPO term and of L_BC, so lambda means the same for every regulariser).
+    """Per-step Gaussian KL(pi_theta || pi_ref) at (state, denoising step) pairs, a mean per action dimension
+    over the pairs (the scale of the PPO term and of L_BC, so lambda means the same for every regulariser).
 
     Both step distributions share the std (it depends on the schedule only), so
-    KL = ||mu - mu_ref||^2 / (2 std^2), here divided by the H x A dims of the chunk.
-    """
+    KL = ||mu - mu_ref||^2 / (2 std^2), here divided by the H x A dims of the chunk. `autocast` is the
+    denoiser's precision context (`FineTunedChain.autocast`)."""
     cfg, schedule = model.config, model.schedule
-    pairs = schedule.step_pairs(cfg.num_inference_steps)
-    cond = model.encode(obs)
-    with torch.no_grad():
-        ref_cond = ref.encode(obs)
-    total = torch.zeros(chain.shape[0], device=chain.device)
-    for i in step_indices:
-        t, t_prev = pairs[i]
-        x_t = chain[:, i]
-        mean, std = schedule.step_distribution(
-            model.eps(x_t, t, cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
-        )
+    with autocast if autocast is not None else contextlib.nullcontext():
+        eps = model.eps_batched(x_t, t, model.encode(obs))
         with torch.no_grad():
-            ref_mean, _ = schedule.step_distribution(
-                ref.eps(x_t, t, ref_cond), x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std
-            )
-        total = total + (mean - ref_mean).pow(2).flatten(1).mean(dim=1) / (2.0 * std**2)
-    return total.mean() / len(step_indices)
+            ref_eps = ref.eps_batched(x_t, t, ref.encode(obs))
+    mean, std = schedule.pair_distribution(eps, x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std)
+    ref_mean, _ = schedule.pair_distribution(ref_eps, x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std)
+    return ((mean - ref_mean).pow(2) / (2.0 * std**2)).flatten(1).mean(dim=1).mean()
 
 
 class StateCritic(nn.Module):

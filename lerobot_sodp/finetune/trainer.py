@@ -1,9 +1,10 @@
 """The fine-tune loop (SODP.md §3), CleanRL style: setup, then per iteration rollout -> advantage -> update,
 with evaluation, metrics and checkpoints around it.
 
-Iterations first seed the target buffer (rollouts of the pre-trained planner, no update; their env steps are
-counted apart, in `seed_env_steps`), then fine-tune until `total_env_steps`; the first
-`critic_warmup_iterations` of those fit the critic only. Every iteration resets its envs with seeds derived
+Iterations first seed the target buffer (rollouts of the pre-trained planner with no planner update; the
+critic, when there is one, is fitted on them), then fine-tune; every env step counts in `total_env_steps`,
+seeding included (`seed_env_steps` says how many were seeding). The first `critic_warmup_iterations`
+iterations of a run fit the critic only. Every iteration resets its envs with seeds derived
 from (seed, rank, iteration) and runs `n_steps` chunks per env; episodes never span iterations, so a
 checkpoint at an iteration boundary restores the run exactly (resume equivalence).
 """
@@ -35,6 +36,7 @@ from lerobot_sodp.finetune.config import FinetunePipelineConfig
 from lerobot_sodp.finetune.counters import RunCounters
 from lerobot_sodp.finetune.distributed import Processes
 from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns, plot_learning_curve
+from lerobot_sodp.finetune.precision import flush_denormals, resolve_precision
 from lerobot_sodp.finetune.rollout import (
     EnvGroups,
     EnvWorkerError,
@@ -81,6 +83,7 @@ class Finetuner:
         self.output_dir = Path(cfg.output_dir)
         if ft.torch_threads:
             torch.set_num_threads(ft.torch_threads)
+        flush_denormals()
         set_seed(cfg.seed + self.rank)
 
         # ---- Policy, processors and the frozen pre-trained copy
@@ -89,6 +92,13 @@ class Finetuner:
         resume_dir = ckpt.last_checkpoint_dir(self.output_dir).resolve() if cfg.resume else None
         load_from = ckpt.pretrained_dir(resume_dir) if resume_dir else Path(cfg.policy.pretrained_path)
         cfg.policy.device = self.device.type
+        own_steps = cfg.policy.num_inference_steps
+        cfg.policy.num_inference_steps = cfg.chain_steps  # the chain that is sampled, fine-tuned and saved
+        self.precision = resolve_precision(ft.precision, self.device)
+        logger.info(
+            f"chain of {cfg.chain_steps} DDIM steps (the planner's own: {own_steps}); denoiser precision "
+            f"{self.precision} in the rollout and the update, fp32 in evaluation"
+        )
         self.policy = SODPPolicy.from_pretrained(load_from, config=cfg.policy).to(self.device)
         if not cfg.resume:
             self.policy.load_ema_into_model()  # fine-tune the weights the checkpoint is evaluated with
@@ -101,7 +111,12 @@ class Finetuner:
         )
         pcfg = self.policy.config
         self.chain = FineTunedChain(
-            self.policy.model, ft.ft_denoising_steps, log_prob_mask=self._log_prob_mask()
+            self.policy.model,
+            ft.ft_denoising_steps,
+            log_prob_mask=self._log_prob_mask(),
+            noise_clip=ft.noise_clip,
+            log_prob_clamp=(ft.logprob_min, None) if ft.logprob_min is not None else None,
+            precision=self.precision,
         )
         self.obs_keys = self.policy.observation_keys
         self.obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in self.obs_keys}
@@ -137,6 +152,8 @@ class Finetuner:
             if ft.uses_target_buffer
             else None
         )
+        # Chunks per regulariser batch: by default as many as a PPO minibatch's pairs come from.
+        self.reg_batch_size = ft.reg_batch_size or max(1, ft.minibatch_size // len(self.chain.ft_indices))
         self.pretrain_batches = self._pretrain_batches() if ft.reg == "pretrain" else None
 
         # ---- Envs
@@ -214,7 +231,7 @@ class Finetuner:
         generator = torch.Generator().manual_seed(self.cfg.seed + self.rank)
         loader = torch.utils.data.DataLoader(
             dataset,
-            batch_size=self.ft.reg_batch_size or self.ft.minibatch_size,
+            batch_size=self.reg_batch_size,
             shuffle=True,
             generator=generator,
         )
@@ -332,21 +349,29 @@ class Finetuner:
         )
         return whiten_per_task(adv, self.columns), returns, values
 
-    def regulariser(self, obs: dict, chains: torch.Tensor) -> torch.Tensor | None:
-        """The regulariser's loss on this minibatch, or None when it has nothing to act on (none; an empty
-        target buffer)."""
+    def regulariser(
+        self, obs: dict, x_t: torch.Tensor | None, step: torch.Tensor | None
+    ) -> torch.Tensor | None:
+        """The regulariser's loss on this minibatch of (state, fine-tuned step) pairs, or None when it has
+        nothing to act on (none; an empty target buffer). bc and pretrain draw chunks of their own data."""
         ft, model = self.ft, self.policy.model
         if ft.reg == "bc":
             if len(self.target) == 0:
                 return None
-            t_obs, t_chunks = self.target.sample(ft.reg_batch_size or ft.minibatch_size)
+            t_obs, t_chunks = self.target.sample(self.reg_batch_size)
             t_obs = {k: v.to(self.device) for k, v in t_obs.items()}
-            return obj.bc_loss(model, t_obs, t_chunks.to(self.device))
+            with self.chain.autocast():
+                return obj.bc_loss(model, t_obs, t_chunks.to(self.device))
         if ft.reg == "kl":
-            return obj.step_kl_to_reference(model, self.chain.frozen, obs, chains, self.chain.ft_indices)
+            step = step.to(self.device)
+            return obj.pair_kl_to_reference(
+                model, self.chain.frozen, obs, x_t, self.chain.step_t[step], self.chain.step_t_prev[step],
+                autocast=self.chain.autocast(),
+            )  # fmt: skip
         if ft.reg == "pretrain":
             p_obs, p_actions = next(self.pretrain_batches)
-            return obj.bc_loss(model, p_obs, p_actions)
+            with self.chain.autocast():
+                return obj.bc_loss(model, p_obs, p_actions)
         return None
 
     def _apply(self, planner_loss: torch.Tensor | None, critic_loss: torch.Tensor | None) -> dict | None:
@@ -376,62 +401,73 @@ class Finetuner:
             self.optimizers[name].step()
         return {f"{name}_grad_norm": float(n) for name, n in norms.items()}
 
-    @property
-    def warming_up(self) -> bool:
-        """The critic-only iterations at the start of fine-tuning."""
-        return self.critic is not None and self.counters.train_iterations < self.ft.critic_warmup_iterations
-
     def update(
-        self, storage: RolloutStorage, advantages: torch.Tensor, returns: torch.Tensor | None = None
+        self,
+        storage: RolloutStorage,
+        advantages: torch.Tensor,
+        returns: torch.Tensor | None = None,
+        train_planner: bool = True,
     ) -> dict[str, float]:
-        """Update phase: update_epochs passes over the rollout in minibatches; EMA kept equal to the
-        weights. During the critic warm-up only the critic is trained. With `reg_timing=after` the
-        regulariser takes its steps (as many as the PPO phase took) after the PPO epochs, alone."""
+        """Update phase: update_epochs passes over the rollout's (chunk, fine-tuned step) pairs in
+        minibatches, each evaluated in one denoiser call, with the critic fitted on as many chunk minibatches
+        beside them; EMA kept equal to the weights. `train_planner=False` (seeding, critic warm-up) fits the
+        critic only. With `reg_timing=after` the regulariser takes its steps (as many as the PPO phase took)
+        after the PPO epochs, alone. `target_kl` ends the PPO epochs at the first minibatch beyond it."""
         ft = self.ft
-        n = advantages.numel()
         obs = {k: v.flatten(0, 1) for k, v in storage.obs.items()}
         chains, old_log_probs = storage.chains.flatten(0, 1), storage.log_probs.flatten(0, 1)
         adv = advantages.flatten()
         ret = returns.flatten() if returns is not None else None
-        train_planner = not self.warming_up
+        n_chunks, n_ft = old_log_probs.shape
+        n_pairs = n_chunks * n_ft
+        n_minibatches = max(1, math.ceil(n_pairs / ft.minibatch_size))
+        chain_index = torch.tensor(self.chain.ft_indices)  # the chain state each fine-tuned step starts from
         joint = ft.reg_timing == "joint" or not ft.uses_ppo
         logs: dict[str, list[float]] = {}
-        counts = {"updates": 0, "skipped": 0, "reg_updates": 0}
+        counts = {"updates": 0, "skipped": 0, "reg_updates": 0, "kl_stop": 0}
 
-        def step(idx: torch.Tensor, ppo: bool, reg: bool, critic: bool) -> None:
-            mb_obs = {k: v[idx].to(self.device) for k, v in obs.items()}
-            mb_chains = chains[idx].to(self.device)
+        def step(pairs: torch.Tensor | None, chunks: torch.Tensor | None, ppo: bool, reg: bool) -> bool:
+            """One gradient step; False when target_kl stops the update here (no step taken)."""
             terms: dict[str, torch.Tensor] = {}
+            mb_obs, x_t, k = {}, None, None
+            if pairs is not None:
+                chunk, k = pairs // n_ft, pairs % n_ft
+                mb_obs = {key: v[chunk].to(self.device) for key, v in obs.items()}
+                x_t = chains[chunk, chain_index[k]].to(self.device)
             if ppo:
-                new_log_probs = self.chain.log_probs(mb_obs, mb_chains)
+                x_next = chains[chunk, chain_index[k] + 1].to(self.device)
+                new_log_probs = self.chain.pair_log_probs(mb_obs, x_t, x_next, k)
                 terms["ppo"], stats = obj.ppo_loss(
                     new_log_probs,
-                    old_log_probs[idx].to(self.device),
-                    adv[idx].to(self.device),
-                    self.clip_eps,
+                    old_log_probs[chunk, k].to(self.device),
+                    adv[chunk].to(self.device) * self.step_weights[k.to(self.device)],
+                    self.clip_eps[k.to(self.device)],
                     log_prob_scale=self.log_prob_scale,
-                    step_weights=self.step_weights,
                 )
                 for key, value in stats.items():
                     logs.setdefault(key, []).append(value)
+                if ft.target_kl is not None and self.procs.mean(stats["approx_kl"]) > ft.target_kl:
+                    counts["kl_stop"] = 1
+                    return False
             if reg:
-                reg_loss = self.regulariser(mb_obs, mb_chains)
+                reg_loss = self.regulariser(mb_obs, x_t, k)
                 if reg_loss is not None:
                     terms["reg"] = reg_loss
             planner_loss = None
             if "ppo" in terms or "reg" in terms:
                 planner_loss = terms.get("ppo", 0.0) + ft.bc_weight * terms.get("reg", 0.0)
             critic_loss = None
-            if critic:
-                feats = obj.StateCritic.features(mb_obs, self.policy.config.state_input_keys)
-                critic_loss = 0.5 * (self.critic(feats) - ret[idx].to(self.device)).pow(2).mean()
+            if chunks is not None:
+                c_obs = {key: obs[key][chunks].to(self.device) for key in self.policy.config.state_input_keys}
+                feats = obj.StateCritic.features(c_obs, self.policy.config.state_input_keys)
+                critic_loss = 0.5 * (self.critic(feats) - ret[chunks].to(self.device)).pow(2).mean()
                 terms["value"] = critic_loss
             if planner_loss is None and critic_loss is None:
-                return
+                return True
             applied = self._apply(planner_loss, critic_loss)
             if applied is None:
                 counts["skipped"] += 1
-                return
+                return True
             counts["updates"] += 1
             counts["reg_updates"] += int("reg" in terms)
             for key, value in applied.items():
@@ -440,22 +476,33 @@ class Finetuner:
                 logs.setdefault("loss_total", []).append(float(planner_loss.detach()))
             for key, value in terms.items():
                 logs.setdefault(f"loss_{key}", []).append(value.item())
+            return True
 
         with_ppo = train_planner and ft.uses_ppo
+        with_reg = train_planner and joint
         minibatches = 0
         for _epoch in range(ft.update_epochs):
-            perm = torch.randperm(n)
-            kl_before = len(logs.get("approx_kl", []))
-            for start in range(0, n, ft.minibatch_size):
-                step(perm[start : start + ft.minibatch_size], with_ppo, train_planner and joint,
-                     self.critic is not None)  # fmt: skip
+            pair_batches = torch.randperm(n_pairs).tensor_split(n_minibatches)
+            # The critic's chunk minibatches, one beside each pair minibatch (reused when there are fewer).
+            chunk_batches = (
+                torch.randperm(n_chunks).tensor_split(min(n_minibatches, n_chunks))
+                if self.critic is not None
+                else None
+            )
+            stopped = False
+            for i, pairs in enumerate(pair_batches):
+                chunks = chunk_batches[i % len(chunk_batches)] if chunk_batches is not None else None
+                needs_pairs = with_ppo or (with_reg and ft.reg == "kl")
+                if not step(pairs if needs_pairs else None, chunks, with_ppo, with_reg):
+                    stopped = True
+                    break
                 minibatches += 1
-            epoch_kl = logs.get("approx_kl", [])[kl_before:]
-            if ft.target_kl is not None and epoch_kl and float(np.mean(epoch_kl)) > ft.target_kl:
+            if stopped:
                 break
         if train_planner and not joint:
             for _ in range(minibatches):
-                step(torch.randint(0, n, (min(ft.minibatch_size, n),)), False, True, False)
+                pairs = torch.randint(0, n_pairs, (min(ft.minibatch_size, n_pairs),))
+                step(pairs if ft.reg == "kl" else None, None, False, True)
         updates, skipped, reg_updates = counts["updates"], counts["skipped"], counts["reg_updates"]
         self.policy.copy_weights_to_ema()
         self.counters.skipped_updates += skipped
@@ -468,6 +515,7 @@ class Finetuner:
         out.update(
             updates=updates,
             reg_updates=reg_updates,
+            kl_stop=counts["kl_stop"],
             critic_warmup=int(not train_planner),
             skipped_updates=self.counters.skipped_updates,
         )
@@ -545,18 +593,23 @@ class Finetuner:
         if self.target is not None:
             self.add_successes(self.storage)
         row: dict = {"phase": "seed" if seeding else "train"}
-        if seeding:
-            c.seed_episodes += len(episodes)
-            c.seed_env_steps += int(steps)
-        else:
+        if not seeding or self.critic is not None:  # seeding rollouts fit the critic too
             advantages, returns, values = self.advantages(self.storage)  # ---- advantage
+            # The first critic_warmup_iterations of the run (seeding or not) fit the critic alone.
+            train_planner = not seeding and not (
+                self.critic is not None and c.iteration < self.ft.critic_warmup_iterations
+            )
             with update_threads(self.ft.update_threads):
-                row.update(self.update(self.storage, advantages, returns))  # ---- update
+                row.update(self.update(self.storage, advantages, returns, train_planner))  # ---- update
             if values is not None:
                 row["explained_variance"] = adv_lib.explained_variance(values.flatten(), returns.flatten())
             if self.return_scaler is not None:
                 row["return_scale"] = self.return_scaler.std
-            c.env_steps += int(steps)
+        c.env_steps += int(steps)
+        if seeding:
+            c.seed_episodes += len(episodes)
+            c.seed_env_steps += int(steps)
+        else:
             c.train_iterations += 1
         c.iteration += 1
         n_done = self.procs.sum(len(episodes))

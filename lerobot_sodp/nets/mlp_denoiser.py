@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from lerobot_sodp.nets.unet1d import time_mlp
+from lerobot_sodp.nets.unet1d import embed_timesteps, time_mlp
 
 
 class ResidualBlock(nn.Module):
@@ -37,5 +37,5 @@ class MLPDenoiser(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, horizon * action_dim))
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
-        x = torch.cat([sample.flatten(1), self.time_embed(timestep), global_cond], dim=-1)
+        x = torch.cat([sample.flatten(1), embed_timesteps(self.time_embed, timestep), global_cond], dim=-1)
         return self.out(self.blocks(self.inp(x))).view(-1, self.horizon, self.action_dim)

@@ -30,6 +30,13 @@ def time_mlp(embed_dim: int) -> nn.Sequential:
     )
 
 
+def embed_timesteps(time_embed: nn.Module, timestep: Tensor) -> Tensor:
+    """time_embed(timestep) (B,) -> (B, D), run once per distinct timestep: a sampler's batch shares one, a
+    fine-tune minibatch holds a few, so the embedding MLP's cost no longer grows with the batch."""
+    distinct, inverse = torch.unique(timestep, return_inverse=True)
+    return time_embed(distinct)[inverse]
+
+
 class Conv1dBlock(nn.Sequential):
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int):
         super().__init__(
@@ -107,7 +114,7 @@ class ConditionalUnet1D(nn.Module):
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
         x = sample.transpose(1, 2)
-        cond = torch.cat([self.time_embed(timestep), global_cond], dim=-1)
+        cond = torch.cat([embed_timesteps(self.time_embed, timestep), global_cond], dim=-1)
         skips = []
         for res1, res2, downsample in self.down:
             x = res2(res1(x, cond), cond)
