@@ -1,7 +1,11 @@
-"""Fine-tune throughput vs raw env throughput on the same envs (issue 5 goal: >= 50%).
+"""Fine-tune throughput vs raw env throughput on the same envs (goal: >= 50%).
 
     .venv/bin/python eval/bench_finetune.py --policy_path=CKPT [--task=reach-v3 --n_envs=8 --iterations=1]
-        [--repeats=3]
+        [--repeats=3] [--previous]
+
+`--previous` also measures, in the same run and on the same machine, the fine-tuner at its earlier compute
+settings (the planner's own 10 DDIM steps, fp32, 10 epochs, minibatches of 250 chunks x 10 steps), so the
+printed speed-up compares like with like.
 
 Raw: random actions through the same chunked AsyncVectorEnv (one IPC per chunk, as the fine-tuner uses).
 Fine-tune: full iterations of the trainer at its defaults (rollout with chain recording, GAE, PPO + BC +
@@ -78,8 +82,31 @@ def main() -> None:
     ap.add_argument("--update_threads", type=int, default=None, help="None = --torch_threads")
     ap.add_argument("--env_groups", type=int, default=None, help="None = the fine-tuner's default")
     ap.add_argument("--minibatch_size", type=int, default=None, help="None = the fine-tuner's default")
+    ap.add_argument("--ddim_steps", type=int, default=None, help="None = the fine-tuner's default")
+    ap.add_argument("--precision", default=None, help="auto|fp32|bf16; None = the fine-tuner's default")
+    ap.add_argument("--previous", action="store_true", help="also measure the earlier compute settings")
     args = ap.parse_args()
+    settings = {"current": {}}
+    if args.previous:
+        settings["previous"] = dict(ddim_steps=None, precision="fp32", update_epochs=10, minibatch_size=2500)
+    summary = {name: run(args, overrides) for name, overrides in settings.items()}
+    if args.previous:
+        (cur_ft, cur_upd), (prev_ft, prev_upd) = summary["current"], summary["previous"]
+        print(
+            f"current vs previous settings, same run: fine-tune env steps/s x{cur_ft / prev_ft:.2f}, "
+            f"update time per 4000 env steps x{prev_upd / cur_upd:.2f} less"
+        )
 
+
+def cli_settings(args) -> dict:
+    """The fine-tune settings given on the command line (the rest are the fine-tuner's defaults)."""
+    names = ("ft_denoising_steps", "update_epochs", "update_threads", "env_groups", "minibatch_size",
+             "ddim_steps", "precision")  # fmt: skip
+    return {k: getattr(args, k) for k in names if getattr(args, k) is not None}
+
+
+def run(args, overrides: dict) -> tuple[float, float]:
+    """Measure one setting; returns (median fine-tune env steps/s, median update s per 4000 env steps)."""
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_sodp  # noqa: F401
@@ -101,17 +128,7 @@ def main() -> None:
                 eval_freq=-1,
                 save_freq=0,
                 torch_threads=args.torch_threads,
-                **{
-                    k: v
-                    for k, v in (
-                        ("ft_denoising_steps", args.ft_denoising_steps),
-                        ("update_epochs", args.update_epochs),
-                        ("update_threads", args.update_threads),
-                        ("env_groups", args.env_groups),
-                        ("minibatch_size", args.minibatch_size),
-                    )
-                    if v is not None
-                },
+                **{**cli_settings(args), **overrides},
             ),
             output_dir=Path(tmp) / "run",
         )
@@ -120,17 +137,23 @@ def main() -> None:
             results = [measure(trainer, args) for _ in range(args.repeats)]
         finally:
             trainer.close()
+    f = cfg.finetune
     print(
-        f"task={args.task} device={args.device} n_envs={args.n_envs} iterations={args.iterations} "
-        f"torch_threads={args.torch_threads} ft_denoising_steps={cfg.finetune.ft_denoising_steps} "
-        f"update_epochs={cfg.finetune.update_epochs} update_threads={args.update_threads} "
-        f"env_groups={cfg.finetune.env_groups} minibatch_size={cfg.finetune.minibatch_size}"
+        f"[{'previous' if overrides else 'current'} settings] task={args.task} device={args.device} "
+        f"n_envs={args.n_envs} iterations={args.iterations} torch_threads={args.torch_threads} "
+        f"ddim_steps={cfg.policy.num_inference_steps} precision={trainer.precision} "
+        f"ft_denoising_steps={f.ft_denoising_steps} update_epochs={f.update_epochs} "
+        f"update_threads={args.update_threads} env_groups={f.env_groups} "
+        f"minibatch_size={f.minibatch_size} pairs"
     )
     for i, (raw, ft, t_roll, t_upd, steps) in enumerate(results):
         print(f"repeat {i}:")
         print(f"  raw env steps/s (random actions, same chunked async envs): {raw:.0f}")
         print(f"  fine-tune env steps/s (rollout + update):                  {ft:.0f}")
-        print(f"    rollout {t_roll:.1f} s, update {t_upd:.1f} s, {steps} env steps")
+        print(
+            f"    rollout {t_roll:.2f} s, update {t_upd:.2f} s, {steps} env steps; per 4000 env steps: "
+            f"update {4000 * t_upd / steps:.2f} s = {t_upd / t_roll:.2f}x the rollout"
+        )
         print(f"  ratio: {100 * ft / raw:.0f}%")
     ratios = [100 * ft / raw for raw, ft, *_ in results]
     print(
@@ -138,6 +161,10 @@ def main() -> None:
         f"min {min(ratios):.0f}%, max {max(ratios):.0f}% (goal >= 50%)"
     )
     sys.stdout.flush()
+    return (
+        float(np.median([ft for _, ft, *_ in results])),
+        float(np.median([4000 * t_upd / steps for *_, t_upd, steps in results])),
+    )
 
 
 if __name__ == "__main__":

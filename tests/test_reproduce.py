@@ -75,7 +75,13 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     assert p.ft_env_steps == 100_000 and p.sac_steps == 24_000
     # fine-tunes: SODP, PPO only and BC-only on 3 seeds, kl and pretrain on 2, x 3 tasks, from the multi-task
     # planner; SODP from each single-task planner on 2 seeds
-    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 27 + 12 + 6, "eval": 1 + 3 + 45 + 3}
+    # evaluations: the multi-task planner at its own DDIM steps and at the fine-tune's, 3 single-task
+    # planners, 45 fine-tunes, 3 SAC baselines
+    assert kinds == {"sac": 7, "data": 5, "pretrain": 4, "finetune": 27 + 12 + 6, "eval": 2 + 3 + 45 + 3}
+    multi = plan.planners["multi"].step
+    (short,) = [s for s in plan.find(kind="eval", model=multi) if s.meta["ddim_steps"]]
+    assert short.meta["ddim_steps"] == p.ft_ddim_steps == 5 and "--policy.num_inference_steps=5" in short.cmd
+    assert all("--finetune.ddim_steps=5" in s.cmd for s in plan.find(kind="finetune"))
     assert {s.meta["seed"] for s in plan.find(kind="finetune", variant="bc_only")} == {0, 1, 2}
     assert {s.meta["seed"] for s in plan.find(kind="finetune", variant="kl")} == {0, 1}
     # the core comparison runs first: every seed of bc, none and bc_only before any kl or pretrain run

@@ -236,6 +236,8 @@ class Plan:
             ]
         if p.ft_n_init_episodes is not None:
             flags.append(f"--finetune.n_init_episodes={p.ft_n_init_episodes}")
+        if p.ft_ddim_steps is not None:
+            flags.append(f"--finetune.ddim_steps={p.ft_ddim_steps}")
         adroit = planner.env_type == "adroit"
         cmd = [
             str(BIN / "lerobot-sodp-finetune"),
@@ -273,6 +275,8 @@ class Plan:
         name = f"ftmt_{'+'.join(tasks)}_{planner.label}_bc_seed{seed}"
         budget = len(tasks) * p.ft_env_steps - p.n_envs * EPISODE_LENGTH // 8  # see ft_total_env_steps_flag
         flags = [f"--finetune.n_init_episodes={p.ft_n_init_episodes}"] if p.ft_n_init_episodes else []
+        if p.ft_ddim_steps is not None:
+            flags.append(f"--finetune.ddim_steps={p.ft_ddim_steps}")
         cmd = [
             str(BIN / "lerobot-sodp-finetune"),
             f"--policy.path={planner.ckpt}",
@@ -304,10 +308,12 @@ class Plan:
         tasks: tuple[str, ...],
         label: str,
         env_type: str = "metaworld_state",
+        ddim_steps: int | None = None,
     ) -> str:
-        """lerobot-eval of one checkpoint on one or more tasks (one task group each in eval_info.json)."""
+        """lerobot-eval of one checkpoint on one or more tasks (one task group each in eval_info.json);
+        `ddim_steps` samples with that many DDIM steps instead of the checkpoint's own."""
         p = self.preset
-        name = f"eval_{model_step}__{label}"
+        name = f"eval_{model_step}__{label}" + (f"_ddim{ddim_steps}" if ddim_steps else "")
         cmd = [
             str(BIN / "lerobot-eval"),
             f"--policy.path={ckpt}",
@@ -319,10 +325,11 @@ class Plan:
             "--env.render_size=64",
             *(["--env.render_frames=false"] if env_type == "metaworld_state" else []),
             f"--policy.device={p.device}",
+            *([f"--policy.num_inference_steps={ddim_steps}"] if ddim_steps else []),
             f"--seed={p.eval_seed}",
             f"--output_dir={self.out(name)}",
         ]
-        meta = {"kind": "eval", "model": model_step, "tasks": tasks}
+        meta = {"kind": "eval", "model": model_step, "tasks": tasks, "ddim_steps": ddim_steps}
         return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta))
 
     def evaluate_sac(self, sac_step: str, task: str) -> str:
@@ -340,9 +347,12 @@ class Plan:
         meta = {"kind": "eval", "model": sac_step, "tasks": (task,)}
         return self.add(Step(name, cmd, deps=(sac_step,), env=self.env(), meta=meta))
 
-    def success(self, model_step: str, task: str) -> float | None:
-        """pc_success of `model_step` on `task` from the first finished evaluation that covers it."""
+    def success(self, model_step: str, task: str, ddim_steps: int | None = None) -> float | None:
+        """pc_success of `model_step` on `task` from the first finished evaluation that covers it (at its own
+        DDIM steps, or at `ddim_steps`)."""
         for s in self.find(kind="eval", model=model_step):
+            if s.meta.get("ddim_steps") != ddim_steps:
+                continue
             if task not in s.meta["tasks"]:
                 continue
             info = self.out(s.name) / "eval_info.json"
@@ -389,6 +399,8 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
         if p.single_task_planners
     }
     plan.evaluate(multi.step, multi.ckpt, all_tasks, "all")
+    if p.ft_ddim_steps is not None:  # what the fine-tune's shorter chain costs before any update
+        plan.evaluate(multi.step, multi.ckpt, tuple(p.finetune_tasks), "ft", ddim_steps=p.ft_ddim_steps)
     for t, single in singles.items():
         plan.evaluate(single.step, single.ckpt, (t,), t)
 

@@ -72,6 +72,9 @@ class Preset:
     ft_eval_freq: int = 2
     # Rollouts of the pre-trained planner that seed the target buffer (None = the fine-tuner's default, 10).
     ft_n_init_episodes: int | None = None
+    # DDIM steps of the fine-tuned chain (--finetune.ddim_steps); the pre-trained planner is also scored at
+    # this step count, to show what fewer steps cost before any update. None = the planner's own.
+    ft_ddim_steps: int | None = 5
     # lerobot-eval episodes per (checkpoint, task), run as one batch; also the SAC evaluator's episodes.
     eval_episodes: int = 20
     # First evaluation seed (lerobot-eval --seed; the SAC evaluator resets episode i with eval_seed + i).

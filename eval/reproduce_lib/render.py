@@ -13,6 +13,7 @@ from reproduce_lib.verdicts import Numbers, mean_std
 
 NAMES = {
     "pretrained_multi": "pre-trained, multi-task (no fine-tuning)",
+    "pretrained_multi_ft_steps": "pre-trained, multi-task, at the fine-tune's DDIM steps (no fine-tuning)",
     "pretrained_single": "pre-trained, single-task (no fine-tuning)",
     "bc": "SODP: PPO + BC on own successes (`reg=bc`)",
     "none": "PPO only (`reg=none`)",
@@ -101,6 +102,20 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
             )
             if p.baseline_seeds
             else "no SAC-from-scratch baseline in this preset."
+        ),
+        *(
+            [
+                "- Budget: every fine-tune env step counts, the target-buffer seeding rollouts included, so "
+                "every arm interacts with the env equally often"
+                + (
+                    f"; the fine-tuned chain has {p.ft_ddim_steps} DDIM steps (`--finetune.ddim_steps`), and "
+                    "the pre-trained planner is scored at its own steps and at those."
+                    if getattr(p, "ft_ddim_steps", None)
+                    else "."
+                )
+            ]
+            if getattr(p, "seeding_in_budget", False)
+            else []
         ),
         f"- Success: `lerobot-eval` (deterministic DDIM), {p.eval_episodes} episodes per checkpoint and "
         f"task, seeds from {p.eval_seed}; SAC: its mean action, same episode count and seeds. Cells: mean ± "
@@ -192,7 +207,17 @@ def _costs(r: dict, p: SimpleNamespace) -> list[str]:
         "## Cost per run",
         "",
         md_table(
-            ["run", "env steps (fine-tune)", "env steps (target-buffer seeding)", "wall min per run"], rows
+            (
+                [
+                    "run",
+                    "env steps (all, seeding included)",
+                    "of which target-buffer seeding",
+                    "wall min per run",
+                ]
+                if getattr(p, "seeding_in_budget", False)
+                else ["run", "env steps (fine-tune)", "env steps (target-buffer seeding)", "wall min per run"]
+            ),
+            rows,
         ),
         "",
         f"Up to {p.parallel} fine-tune, SAC or evaluation runs ran side by side (one core each); "

@@ -124,11 +124,18 @@ def no_op_tasks(plan: Plan, variant: str) -> dict[str, list[int]]:
 def main_numbers(plan: Plan) -> dict[str, Numbers]:
     p = plan.preset
     multi = plan.planners["multi"]
-    table: dict[str, Numbers] = {"pretrained_multi": {}, "pretrained_single": {}}
+    table: dict[str, Numbers] = {
+        "pretrained_multi": {},
+        "pretrained_multi_ft_steps": {},
+        "pretrained_single": {},
+    }
     for t in p.finetune_tasks:
         v = plan.success(multi.step, t)
         if v is not None:
             table["pretrained_multi"][t] = [v]
+        v = plan.success(multi.step, t, ddim_steps=p.ft_ddim_steps) if p.ft_ddim_steps else None
+        if v is not None:
+            table["pretrained_multi_ft_steps"][t] = [v]
         single = plan.planners.get(f"single-{t}")
         v = plan.success(single.step, t) if single else None
         if v is not None:
@@ -198,6 +205,8 @@ def _settings(plan: Plan) -> dict:
         "near_optimal": NEAR_OPTIMAL,
         "adroit_select": ADROIT_SELECT,
         "adroit_config": ADROIT_CONFIG,
+        # every fine-tune env step counts in the budget, seeding included (the cost table says so)
+        "seeding_in_budget": True,
     }
 
 
@@ -446,6 +455,7 @@ def collect_results(plan: Plan, status: dict[str, str], elapsed_s: float) -> dic
     p = plan.preset
     main = main_numbers(plan)
     singles = ["single_bc"] if p.single_task_finetune else []
+    ft_steps_row = ["pretrained_multi_ft_steps"] if p.ft_ddim_steps else []
     return {
         "version": VERSION,
         "preset": p.name,
@@ -456,7 +466,14 @@ def collect_results(plan: Plan, status: dict[str, str], elapsed_s: float) -> dic
         "settings": _settings(plan),
         "data": _data(plan),
         "main": main,
-        "main_methods": ["pretrained_multi", "pretrained_single", *p.variants, *singles, "sac"],
+        "main_methods": [
+            "pretrained_multi",
+            *ft_steps_row,
+            "pretrained_single",
+            *p.variants,
+            *singles,
+            "sac",
+        ],
         "no_op": {v: no_op_tasks(plan, v) for v in ("bc", "bc_only") if v in p.variants},
         "verdicts": [v.to_json() for v in ordering_verdicts(main, p.eval_episodes)],
         "costs": _costs(plan),
