@@ -8,7 +8,7 @@ Prints, from one run on one machine:
   3. end-to-end lerobot-train steps/s (its own data_s + updt_s log) beside model-only steps/s for the same
      batch.
 
-    python eval/bench_policy.py [--quick]
+    python eval/bench_policy.py [--quick] [--device=cuda]
 """
 
 from __future__ import annotations
@@ -39,6 +39,13 @@ MATCHED = {
     "down_dims": (128, 256, 384),
     "kernel_size": 5,
 }
+# Where the policies run (--device); the timings synchronise with it.
+DEVICE = "cpu"
+
+
+def sync() -> None:
+    if DEVICE.startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def features(with_env_state: bool) -> tuple[dict, dict]:
@@ -54,7 +61,7 @@ def make_dp():
 
     inputs, outputs = features(True)
     cfg = DiffusionConfig(
-        device="cpu",
+        device=DEVICE,
         input_features=inputs,
         output_features=outputs,
         noise_scheduler_type="DDIM",
@@ -63,14 +70,15 @@ def make_dp():
         diffusion_step_embed_dim=128,
         **MATCHED,
     )
-    return DiffusionPolicy(cfg)
+    return DiffusionPolicy(cfg).to(DEVICE)
 
 
 def make_sodp(matched: bool):
     inputs, outputs = features(matched)
     # Encoders output 39 per state, so the UNet sees the same 156-d condition as DP and has its exact size.
     extra = {"denoiser": "unet", "state_encoder_dims": (64, OBS_DIM), **MATCHED} if matched else {}
-    return SODPPolicy(SODPConfig(device="cpu", input_features=inputs, output_features=outputs, **extra))
+    cfg = SODPConfig(device=DEVICE, input_features=inputs, output_features=outputs, **extra)
+    return SODPPolicy(cfg).to(DEVICE)
 
 
 def train_samples_per_s(policy, batch_size: int, iters: int) -> float:
@@ -78,6 +86,7 @@ def train_samples_per_s(policy, batch_size: int, iters: int) -> float:
     batch = {k: torch.randn(batch_size, cfg.n_obs_steps, OBS_DIM) for k in cfg.input_features}
     batch[ACTION] = torch.rand(batch_size, cfg.horizon, ACT_DIM) * 2 - 1
     batch["action_is_pad"] = torch.zeros(batch_size, cfg.horizon, dtype=torch.bool)
+    batch = {k: v.to(DEVICE) for k, v in batch.items()}
     policy.train()
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
 
@@ -89,9 +98,11 @@ def train_samples_per_s(policy, batch_size: int, iters: int) -> float:
 
     for _ in range(3):
         step()
+    sync()
     start = time.perf_counter()
     for _ in range(iters):
         step()
+    sync()
     return batch_size * iters / (time.perf_counter() - start)
 
 
@@ -99,12 +110,14 @@ def train_samples_per_s(policy, batch_size: int, iters: int) -> float:
 def ms_per_action(policy, n_actions: int) -> float:
     policy.eval()
     policy.reset()
-    obs = {k: torch.randn(1, OBS_DIM) for k in policy.config.input_features}
+    obs = {k: torch.randn(1, OBS_DIM, device=DEVICE) for k in policy.config.input_features}
     for _ in range(2 * policy.config.n_action_steps):
         policy.select_action(obs)
+    sync()
     start = time.perf_counter()
     for _ in range(n_actions):
         policy.select_action(obs)
+    sync()
     return (time.perf_counter() - start) / n_actions * 1e3
 
 
@@ -138,7 +151,7 @@ def lerobot_train_step_times(root: Path, out: Path, batch_size: int, steps: int)
         "--policy.type=sodp",
         "--dataset.repo_id=local/bench",
         f"--dataset.root={root}",
-        "--policy.device=cpu",
+        f"--policy.device={DEVICE}",
         "--policy.push_to_hub=false",
         f"--steps={steps}",
         f"--batch_size={batch_size}",
@@ -161,7 +174,10 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
+    parser.add_argument("--device", default="cpu", help="where the policies run (cpu, cuda)")
     args = parser.parse_args()
+    global DEVICE
+    DEVICE = args.device
     iters, n_actions, batch = (5, 40, 64) if args.quick else (30, 400, 64)
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -169,7 +185,7 @@ def main() -> None:
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__}"
     )
-    print(f"one thread; batch {batch} for training, batch 1 for select_action\n")
+    print(f"device {DEVICE}, one CPU thread; batch {batch} for training, batch 1 for select_action\n")
 
     sodp_u, dp = make_sodp(matched=True), make_dp()
     n_params = sum(p.numel() for p in sodp_u.model.parameters())
