@@ -274,3 +274,22 @@ def test_clip_schedule_interpolates_at_its_rate():
     mid = 0.01 + 0.04 * (math.exp(1.5) - 1) / (math.exp(3.0) - 1)
     assert fast[0].item() == pytest.approx(0.01) and fast[-1].item() == pytest.approx(0.05)
     assert fast[2].item() == pytest.approx(mid) and slow[2].item() > fast[2].item()
+
+
+def test_bad_compute_options_are_refused_with_the_flag_named(pretrained, tmp_path):
+    from lerobot_sodp.finetune.config import FinetuneConfig
+
+    for bad, match in (
+        ({"precision": "fp16"}, "--finetune.precision must be one of"),
+        ({"ddim_steps": 0}, "--finetune.ddim_steps must be >= 1"),
+        ({"noise_clip": 0.0}, "--finetune.noise_clip must be > 0"),
+        ({"target_kl": -1.0}, "--finetune.target_kl must be > 0"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            FinetuneConfig(**bad)
+    cfg = make_cfg(pretrained, tmp_path / "a", ddim_steps=101)
+    with pytest.raises(ValueError, match=r"ddim_steps must be in \[1, num_train_timesteps=100\]"):
+        cfg.validate()
+    cfg = make_cfg(pretrained, tmp_path / "b", ddim_steps=4, ft_denoising_steps=5)
+    with pytest.raises(ValueError, match="ft_denoising_steps=5 exceeds the chain's 4 DDIM steps"):
+        cfg.validate()

@@ -1,0 +1,93 @@
+"""The error bf16 puts into the PPO ratio, on a real planner and real rollouts, against fp32.
+
+    .venv/bin/python eval/bench_precision.py --policy_path=CKPT [--task=reach-v3 --n_envs=8]
+
+One fp32 rollout of the fine-tuner (real observations and denoising chains), then every (chunk, fine-tuned
+step) pair's log-probability recomputed under fp32 and under bf16 autocast. Prints the per-dimension
+log-ratio error |log pi_bf16 - log pi_fp32| / dims (what the clip range bounds), its mean, 99th percentile and
+maximum, against the clip range; and, for a bf16 rollout recomputed in bf16 with another minibatch layout,
+how far the first epoch's ratios are from 1.
+"""
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def rollout_pairs(policy_path: str, task: str, n_envs: int, precision: str, out: Path):
+    """A fine-tuner at `precision`, one rollout, and every pair of it: (trainer, pairs)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
+    from lerobot_sodp.finetune.trainer import Finetuner
+
+    policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=["--device=cpu"])
+    policy.pretrained_path = Path(policy_path)
+    cfg = FinetunePipelineConfig(
+        env=MetaworldStateEnvConfig(task=task),
+        policy=policy,
+        finetune=FinetuneConfig(n_envs=n_envs, n_init_episodes=0, eval_freq=-1, precision=precision),
+        output_dir=out,
+    )
+    trainer = Finetuner(cfg)
+    try:
+        torch.manual_seed(0)
+        trainer.rollout()
+    finally:
+        trainer.close()
+    st = trainer.storage
+    obs = {k: v.flatten(0, 1) for k, v in st.obs.items()}
+    chains, old = st.chains.flatten(0, 1), st.log_probs.flatten(0, 1)
+    n, n_ft = old.shape
+    chunk, k = torch.arange(n).repeat_interleave(n_ft), torch.arange(n_ft).repeat(n)
+    index = torch.tensor(trainer.chain.ft_indices)[k]
+    pairs = ({key: v[chunk] for key, v in obs.items()}, chains[chunk, index], chains[chunk, index + 1], k)
+    return trainer, pairs, old[chunk, k]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--policy_path", required=True)
+    ap.add_argument("--task", default="reach-v3")
+    ap.add_argument("--n_envs", type=int, default=8)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32, pairs, _ = rollout_pairs(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
+        bf16, pairs16, old16 = rollout_pairs(
+            args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b"
+        )
+    scale, clip = fp32.log_prob_scale, fp32.clip_eps
+    with torch.no_grad():
+        err = (bf16.chain.pair_log_probs(*pairs) - fp32.chain.pair_log_probs(*pairs)).abs() * scale
+        obs, x_t, x_next, k = pairs16
+        perm = torch.randperm(len(k))  # another minibatch layout than the rollout's
+        new = bf16.chain.pair_log_probs(
+            {key: v[perm] for key, v in obs.items()}, x_t[perm], x_next[perm], k[perm]
+        )
+    start = ((new - old16[perm]) * scale).abs()
+    print(
+        f"planner {args.policy_path}, {args.task}, {len(k)} (chunk, step) pairs of "
+        f"{fp32.chain.num_steps} DDIM steps, {int(1 / scale)} dims per log-prob; "
+        f"clip range {clip.min():.3g}-{clip.max():.3g}"
+    )
+    print(
+        f"bf16 vs fp32, same pairs: per-dimension log-ratio error mean {err.mean():.2e}, "
+        f"p99 {err.quantile(0.99):.2e}, max {err.max():.2e} "
+        f"(max / smallest clip = {err.max() / clip.min():.2f})"
+    )
+    print(
+        f"bf16 rollout, bf16 recompute in another layout: |log ratio| per dimension mean {start.mean():.2e}, "
+        f"max {start.max():.2e} (the first epoch's ratios are 1 within {start.max().exp() - 1:.1e})"
+    )
+
+
+if __name__ == "__main__":
+    main()
