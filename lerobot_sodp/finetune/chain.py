@@ -5,7 +5,8 @@ updated. With `ft_denoising_steps = K'`, the first S - K' steps of the S-step ch
 last K' run (and are optimised in) the fine-tuned copy. `frozen` is also the reference of the `kl`
 regulariser. `log_prob_mask` (H, 1) keeps only some steps of the chunk in the log-probs (the fine-tuner's
 default: the executed ones, the only ones the reward is evidence about). `noise_clip` and `log_prob_clamp`
-are DPPO's guards (`diffusion.sample`); `precision` is the denoiser's (`finetune/precision.py`).
+are DPPO's guards (`diffusion.sample`); `precision` is the update's denoiser precision
+(`finetune/precision.py`).
 """
 
 from __future__ import annotations
@@ -65,37 +66,38 @@ class FineTunedChain:
 
     @torch.no_grad()
     def sample(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K')."""
-        with self.autocast():
-            cond = self.model.encode(obs)
-            if self.n_frozen_steps == 0:
-                out = self.model.sample_chain(
-                    cond, log_prob_mask=self.log_prob_mask, noise_clip=self.noise_clip,
-                    log_prob_clamp=self.log_prob_clamp,
-                )  # fmt: skip
-                return out.chain, out.log_probs
-            cfg = self.model.config
-            frozen_cond = self.frozen.encode(obs)
-            frozen_timesteps = set(self.model.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
-
-            def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
-                if t in frozen_timesteps:
-                    return self.frozen.eps(x, t, frozen_cond)
-                return self.model.eps(x, t, cond)
-
-            out = diffusion.sample(
-                eps,
-                cond,
-                self.model.schedule,
-                shape=self.model.chunk_shape,
-                num_steps=self.num_steps,
-                eta=cfg.chain_eta,
-                min_std=cfg.chain_min_std,
-                record_chain=True,
-                log_prob_mask=self.log_prob_mask,
-                noise_clip=self.noise_clip,
+        """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K'), in fp32: at a
+        rollout's few envs per call bf16 is slower than fp32 on a CPU (its casts cost more than its matmuls
+        save), and its rounding against the update's is measured (eval/README.md, "Fine-tune precision")."""
+        cond = self.model.encode(obs)
+        if self.n_frozen_steps == 0:
+            out = self.model.sample_chain(
+                cond, log_prob_mask=self.log_prob_mask, noise_clip=self.noise_clip,
                 log_prob_clamp=self.log_prob_clamp,
-            )
+            )  # fmt: skip
+            return out.chain, out.log_probs
+        cfg = self.model.config
+        frozen_cond = self.frozen.encode(obs)
+        frozen_timesteps = set(self.model.schedule.timesteps(self.num_steps)[: self.n_frozen_steps])
+
+        def eps(x: Tensor, t: int, _cond: Tensor) -> Tensor:
+            if t in frozen_timesteps:
+                return self.frozen.eps(x, t, frozen_cond)
+            return self.model.eps(x, t, cond)
+
+        out = diffusion.sample(
+            eps,
+            cond,
+            self.model.schedule,
+            shape=self.model.chunk_shape,
+            num_steps=self.num_steps,
+            eta=cfg.chain_eta,
+            min_std=cfg.chain_min_std,
+            record_chain=True,
+            log_prob_mask=self.log_prob_mask,
+            noise_clip=self.noise_clip,
+            log_prob_clamp=self.log_prob_clamp,
+        )
         return out.chain, out.log_probs[:, self.ft_indices]
 
     def log_probs(self, obs: dict[str, Tensor], chain: Tensor) -> Tensor:

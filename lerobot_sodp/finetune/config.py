@@ -73,9 +73,9 @@ class FinetuneConfig:
     # too); fewer than pre-training used costs proportionally less in the rollout and the update (DPPO
     # fine-tunes 5). None = the planner's own num_inference_steps.
     ddim_steps: int | None = 5
-    # Precision of the denoiser's forward in the rollout's sampler and the update: `bf16` autocast (weights,
-    # optimizer state, log-probs and losses stay fp32), `fp32`, or `auto` = bf16 where the device multiplies
-    # bf16 natively (CUDA with bf16; CPUs with AMX or AVX512-BF16), else fp32. Evaluation is always fp32.
+    # Precision of the denoiser's forward in the update: `bf16` autocast (weights, optimizer state, log-probs
+    # and losses stay fp32), `fp32`, or `auto` = bf16 where the device multiplies bf16 natively (CUDA with
+    # bf16; CPUs with AMX or AVX512-BF16), else fp32. The rollout's sampler and evaluation run fp32.
     precision: str = "auto"
     # The training sampler's standard-normal noise is clipped to [-noise_clip, noise_clip] at every step
     # (DPPO's guard against extreme samples and ratios); None = no clip.
@@ -120,8 +120,9 @@ class FinetuneConfig:
     # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
     # A PPO-only speed knob: with reg=bc the BC gains then reach only those K' steps (warned at start).
     ft_denoising_steps: int | None = None
-    # Passes over each iteration's rollout batch.
-    update_epochs: int = 10
+    # Passes over each iteration's rollout batch (the update's cost is proportional to it: eval/README.md,
+    # "Fine-tune benchmark").
+    update_epochs: int = 5
     # (Chunk, fine-tuned denoising step) pairs per gradient step (DPPO's minibatches): the pairs of an
     # iteration are shuffled together and each minibatch is evaluated in one denoiser call.
     minibatch_size: int = 1250

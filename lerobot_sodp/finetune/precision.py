@@ -1,9 +1,10 @@
-"""The fine-tuner's compute precision: bf16 autocast where the hardware multiplies bf16 natively (CUDA with
-bf16, CPUs with AMX or AVX512-BF16), fp32 elsewhere.
+"""The update's compute precision: bf16 autocast where the hardware multiplies bf16 natively (CUDA with bf16,
+CPUs with AMX or AVX512-BF16), fp32 elsewhere.
 
-Only the denoiser's forward runs in bf16 (torch autocast: matmuls and convolutions); the weights, the
-optimizer state, the denoising step's mean and std, the log-probs and the losses stay fp32, so bf16 changes
-the rounding of eps and nothing else (its error on the PPO ratio: eval/README.md, "Fine-tune precision").
+Only the denoiser's forward in the update runs in bf16 (torch autocast: matmuls and convolutions); the
+weights, the optimizer state, the denoising step's mean and std, the log-probs and the losses stay fp32, so
+bf16 changes the rounding of eps and nothing else (its error on the PPO ratio: eval/README.md, "Fine-tune
+precision").
 """
 
 from __future__ import annotations

@@ -97,7 +97,7 @@ class Finetuner:
         self.precision = resolve_precision(ft.precision, self.device)
         logger.info(
             f"chain of {cfg.chain_steps} DDIM steps (the planner's own: {own_steps}); denoiser precision "
-            f"{self.precision} in the rollout and the update, fp32 in evaluation"
+            f"{self.precision} in the update, fp32 in the rollout and evaluation"
         )
         self.policy = SODPPolicy.from_pretrained(load_from, config=cfg.policy).to(self.device)
         if not cfg.resume:
