@@ -191,7 +191,7 @@ def test_cameras_only_is_refused_and_cameras_beside_a_state_are_ignored_with_a_w
 @pytest.mark.parametrize(
     ("task", "message"),
     [
-        ("reach-v9", "Unknown Meta-World task 'reach-v9'. Expected one of 'mt10', 'mt50' or:"),
+        ("reach-v9", "Unknown Meta-World task 'reach-v9'; did you mean 'reach-v3'?"),
         ("mt10", "--finetune.n_envs=8 must be >= the number of tasks (10: ['reach-v3', 'push-v3',"),
         ("reach-v3,push-v3,reach-v3", "--env.task names a task more than once"),
     ],

@@ -7,12 +7,14 @@ gymnasium-robotics 1.4 scenes (see `datasets/adroit_pointcloud.md`).
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
+from lerobot_sodp.cli_errors import UsageError
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.envs.base import FinetuneEnvConfig
 
@@ -50,7 +52,12 @@ def check_adroit_task(task: str | None) -> str:
     """The task name, or a clear error: one task per config, as the three tasks' action sizes differ."""
     name = (task or "").strip().lower()
     if name not in ADROIT_TASKS:
-        raise ValueError(f"Unknown Adroit task '{task}'. Expected one of {sorted(ADROIT_TASKS)}.")
+        near = difflib.get_close_matches(name, sorted(ADROIT_TASKS), n=1, cutoff=0.5)
+        hint = f"did you mean '{near[0]}'? " if near else ""
+        raise UsageError(
+            f"Unknown Adroit task '{task}'; {hint}--env.task takes one of {sorted(ADROIT_TASKS)} "
+            "(one task per run: their action sizes differ)."
+        )
     return name
 
 

@@ -6,12 +6,14 @@ own. This module stays cheap to import: Meta-World and MuJoCo load only when an 
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
+from lerobot_sodp.cli_errors import UsageError
 from lerobot_sodp.constants import (
     ACTION,
     METAWORLD_ACTION_DIM,
@@ -55,19 +57,26 @@ def resolve_metaworld_tasks(task: str) -> list[str]:
         return list(mt50_tasks())
     names = [t.strip() for t in task.split(",") if t.strip()]
     if not names:
-        raise ValueError(
+        raise UsageError(
             "--env.task is empty: give a Meta-World task name (e.g. reach-v3), 'mt10' or 'mt50'."
         )
-    known = set(mt50_tasks())
+    known = mt50_tasks()
     out = []
     for name in names:
         v3 = name[: -len("-v2")] + "-v3" if name.endswith("-v2") else name
         if v3 not in known:
-            raise ValueError(
-                f"Unknown Meta-World task '{name}'. Expected one of 'mt10', 'mt50' or: {sorted(known)}"
-            )
+            raise UsageError(unknown_task_message(name, v3, known))
         out.append(v3)
     return out
+
+
+def unknown_task_message(name: str, v3: str, known: tuple[str, ...]) -> str:
+    """One line: the nearest valid name (difflib), or the MT10 names when nothing is close."""
+    near = difflib.get_close_matches(v3, (*known, "mt10", "mt50"), n=1, cutoff=0.6)
+    usage = "--env.task takes an MT50 task name, a comma list of them, 'mt10' or 'mt50'"
+    if near:
+        return f"Unknown Meta-World task '{name}'; did you mean '{near[0]}'? ({usage})"
+    return f"Unknown Meta-World task '{name}'; {usage} (MT10: {', '.join(MT10_TASKS)})"
 
 
 @EnvConfig.register_subclass("metaworld_state")
