@@ -24,6 +24,10 @@ class UsageError(ValueError):
     """A mistake in what the user asked for; its message names the cause and the fix."""
 
 
+class ExistingOutputError(UsageError, FileExistsError):
+    """An output is there already and --overwrite is not set."""
+
+
 def debug_requested() -> bool:
     return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
 
@@ -54,9 +58,9 @@ def usage_message(exc: BaseException, config_errors: bool) -> str | None:
     """The message to print for `exc`, or None when it is not a user error (its traceback is then shown).
 
     A UsageError anywhere in the chain is one. With `config_errors` (while a config is parsed and
-    validated) so is the innermost ValueError / OSError: draccus wraps a `__post_init__` check in "Couldn't
-    instantiate class ...", which says nothing about the cause; a draccus error with no such cause is its
-    own message (a value of the wrong type)."""
+    validated) so is the outermost ValueError / OSError under draccus' wrapper: draccus wraps a
+    `__post_init__` check in "Couldn't instantiate class ...", which says nothing about the cause; a
+    draccus error with no such cause is its own message (a value of the wrong type)."""
     chain = list(_chain(exc))
     for e in chain:
         if isinstance(e, UsageError):
@@ -65,7 +69,7 @@ def usage_message(exc: BaseException, config_errors: bool) -> str | None:
         return None
     from draccus.utils import DraccusException
 
-    for e in reversed(chain):
+    for e in chain:  # the outermost: a message of ours that wraps a lower-level cause is the one to show
         if isinstance(e, ValueError | OSError) and not isinstance(e, DraccusException):
             return _one_line(e)
     for e in reversed(chain):

@@ -21,10 +21,12 @@ from pathlib import Path
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
+from lerobot.utils.utils import init_logging
 
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
+from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.config_loading import load_policy_config
-from lerobot_sodp.data.writing.output import DatasetOutputConfig
+from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
 logger = logging.getLogger("lerobot_sodp.collect")
@@ -147,7 +149,7 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     """Roll out the behaviour and write a LeRobotDataset; return its root."""
     from lerobot_sodp.data.collection.collectors import collect_episodes, env_features
 
-    cfg.refuse_existing_root()  # before the slow rollouts
+    cfg.refuse_existing_root()  # before the slow rollouts (DatasetOutputConfig raises a UsageError)
     tasks = cfg.env.task_names()
     probe = cfg.env.make_single_env(tasks[0])
     features = env_features(probe)
@@ -171,24 +173,43 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     return cfg.write(episodes, fps=cfg.env.fps, features=features, provenance=provenance, show_progress=False)
 
 
+PROG = "lerobot-sodp-collect"
+
+
 @parser.wrap()
-def _main(cfg: CollectConfig) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        if cfg.behavior == "sac":
-            collect_sac(cfg)
-        else:
-            root = collect_dataset(cfg)
-            logger.info(f"Wrote the {cfg.behavior} dataset to {root}")
-    except (FileExistsError, ValueError) as err:
-        sys.exit(f"lerobot-sodp-collect: error: {err}")
+def _parse(cfg: CollectConfig) -> CollectConfig:
+    return cfg
+
+
+def sac_summary(cfg: CollectConfig, buffers: list[Path]) -> str:
+    """One line: each task's replay buffer and SAC model file, and the flag that converts them."""
+    files = []
+    for path in buffers:
+        model = path.parent / f"{path.stem}_sac.zip"
+        files.append(f"{path.name} + {model.name}" if model.exists() else path.name)
+    fmt = "dp3_zarr" if cfg.env.type == "adroit" else "flat"
+    return (
+        f"Wrote {len(buffers)} SAC replay buffer(s) of {cfg.sac.steps} steps each to {cfg.output_dir}: "
+        f"{', '.join(files)} (next: lerobot-sodp-convert --format={fmt} --input=...)"
+    )
 
 
 def main() -> None:
+    take_debug_flag(sys.argv)
     # draccus needs the choice type before any --env.* field: default it to metaworld_state.
     if not any(arg.startswith(("--env.type", "--config_path")) for arg in sys.argv[1:]):
         sys.argv.insert(1, "--env.type=metaworld_state")
-    _main()
+    init_logging()
+    with one_line_errors(PROG, config_errors=True):
+        cfg = _parse()
+    if cfg.behavior == "sac":
+        with one_line_errors(PROG):  # a bad task or an existing output is the user's; a crash is not
+            buffers = collect_sac(cfg)
+        logger.info(sac_summary(cfg, buffers))
+    else:
+        with one_line_errors(PROG):
+            root = collect_dataset(cfg)
+        logger.info(dataset_summary(root, cfg.repo_id))
 
 
 if __name__ == "__main__":

@@ -19,11 +19,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import draccus
+from lerobot.utils.utils import init_logging
 
+from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.data.sources.formats import READERS, Source, get_reader
 from lerobot_sodp.data.sources.select import parse_selection, select_episodes
-from lerobot_sodp.data.sources.validate import SourceError
-from lerobot_sodp.data.writing.output import DatasetOutputConfig
+from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.data.writing.writer import Episode
 
 logger = logging.getLogger("lerobot_sodp.convert")
@@ -119,22 +120,28 @@ def convert(cfg: ConvertConfig) -> Path:
         show_progress=cfg.progress,
         total=provenance["episodes"],
     )
-    logger.info(f"Wrote {provenance['episodes']} episodes, {provenance['transitions']} frames to {root}")
     return root
 
 
+PROG = "lerobot-sodp-convert"
+
+
 @draccus.wrap()
-def _main(cfg: ConvertConfig) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    logger.info(f"Converting with {asdict(cfg)}")
-    try:
-        convert(cfg)
-    except (SourceError, FileExistsError, ValueError) as err:
-        sys.exit(f"lerobot-sodp-convert: error: {err}")
+def _parse(cfg: ConvertConfig) -> ConvertConfig:
+    return cfg
 
 
 def main() -> None:
-    _main()
+    take_debug_flag(sys.argv)
+    init_logging()
+    with one_line_errors(PROG, config_errors=True):
+        cfg = _parse()
+    logger.info(f"Converting with {asdict(cfg)}")
+    # Everything convert raises on bad input (a SourceError names the file, key and expected shape) is
+    # about the input the user gave.
+    with one_line_errors(PROG, config_errors=True):
+        root = convert(cfg)
+    logger.info(dataset_summary(root, cfg.repo_id))
 
 
 if __name__ == "__main__":

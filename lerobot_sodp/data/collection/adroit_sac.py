@@ -20,6 +20,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from lerobot_sodp.cli_errors import ExistingOutputError
 from lerobot_sodp.data.collection.collectors import train_sac
 from lerobot_sodp.data.sources.flat_npz import episode_ends
 from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
@@ -60,7 +61,7 @@ def write_dp3_zarr(
 
     path = Path(path)
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass --overwrite=true to replace it")
+        raise ExistingOutputError(f"{path} already exists; pass --overwrite=true to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(path)
     tmp = staging_dir(path)
@@ -83,7 +84,7 @@ def train_sac_pointcloud(
     out_dir = Path(out_dir)
     target = out_dir / f"{task}.zarr"
     if target.exists() and not overwrite:
-        raise FileExistsError(f"{target} already exists; pass --overwrite=true to replace it")
+        raise ExistingOutputError(f"{target} already exists; pass --overwrite=true to replace it")
     recorder = PointCloudRecorder(env)
     npz_path = train_sac(recorder, task, out_dir, steps=steps, seed=seed, overwrite=overwrite, **sac_kwargs)
     with np.load(npz_path) as flat:

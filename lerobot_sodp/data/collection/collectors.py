@@ -16,8 +16,8 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from tqdm import tqdm
 
+from lerobot_sodp.cli_errors import ExistingOutputError
 from lerobot_sodp.constants import (
     ACTION,
     NEXT_DONE,
@@ -29,6 +29,7 @@ from lerobot_sodp.constants import (
 )
 from lerobot_sodp.data.writing.staging import remove_stale_staging, staging_dir
 from lerobot_sodp.data.writing.writer import MIN_EPISODE_FRAMES, Episode
+from lerobot_sodp.progress import progress as progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -133,7 +134,7 @@ def collect_episodes(
     progress: bool = True,
 ):
     """Yield `n_episodes` episodes per task; episode j of task i resets with seed `seed + 1000 * i + j`."""
-    bar = tqdm(total=n_episodes * len(tasks), desc="collecting", unit="ep", disable=not progress)
+    bar = progress_bar(total=n_episodes * len(tasks), desc="collecting", unit="ep", disable=not progress)
     successes = 0
     for i, task in enumerate(tasks):
         env = make_env(task)
@@ -142,8 +143,8 @@ def collect_episodes(
             for j in range(n_episodes):
                 episode = rollout(env, act, seed=seed + 1000 * i + j, task=task)
                 successes += bool(episode.frames[NEXT_SUCCESS].any())
+                bar.set_postfix(task=task, success=f"{successes}/{bar.n + 1}")
                 bar.update(1)
-                bar.set_postfix(task=task, success=f"{successes}/{bar.n}")
                 if len(episode.frames[ACTION]) < MIN_EPISODE_FRAMES:
                     # e.g. a success on the very first step; a dataset cannot hold such an episode
                     logger.warning(
@@ -239,7 +240,7 @@ def train_sac(
         targets.append(out_dir / f"{task}_replay_buffer.pkl")
     existing = [p for p in targets if p.exists()]
     if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]} already exists; pass --overwrite=true to replace it")
+        raise ExistingOutputError(f"{existing[0]} already exists; pass --overwrite=true to replace it")
     torch.set_num_threads(1)
     flat = FlatStateEnv(env)
     model = SAC(
@@ -258,7 +259,7 @@ def train_sac(
 
     class _Bar(BaseCallback):
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=steps, desc=f"SAC {task}", unit="step", disable=not progress)
+            self.bar = progress_bar(total=steps, desc=f"SAC {task}", unit="step", disable=not progress)
 
         def _on_step(self) -> bool:
             self.bar.update(1)

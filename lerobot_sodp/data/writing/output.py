@@ -4,6 +4,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from lerobot_sodp.cli_errors import ExistingOutputError
 from lerobot_sodp.data.writing.writer import Episode, describe, write_dataset
 
 
@@ -33,7 +34,10 @@ class DatasetOutputConfig:
         """The output root, refused before any work is done if it exists and --overwrite is not set."""
         root = self.output_root()
         if root.exists() and not self.overwrite:
-            raise FileExistsError(f"Output root {root} already exists; pass --overwrite=true to replace it")
+            raise ExistingOutputError(
+                f"Output root {root} already exists; pass --overwrite=true to replace it or choose another "
+                "--root"
+            )
         return root
 
     def write(
@@ -55,3 +59,25 @@ class DatasetOutputConfig:
 
             push_dataset(self.repo_id, root, private=self.private, description=describe(provenance))
         return root
+
+
+def dataset_summary(root: Path, repo_id: str) -> str:
+    """One line read back from the written dataset: episodes, frames, successful episodes, tasks, where."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from lerobot_sodp.constants import NEXT_SUCCESS
+
+    info = json.loads((Path(root) / "meta" / "info.json").read_text())
+    episodes, frames = info["total_episodes"], info["total_frames"]
+    successes = "no success column"
+    if NEXT_SUCCESS in info["features"]:
+        table = pq.read_table(Path(root) / "data", columns=["episode_index", NEXT_SUCCESS])
+        flags = [f[0] if isinstance(f, list) else f for f in table[NEXT_SUCCESS].to_pylist()]  # shape (1,)
+        succeeded = {e for e, f in zip(table["episode_index"].to_pylist(), flags) if f}
+        successes = f"{len(succeeded)} successful"
+    return (
+        f"Wrote {episodes} episodes ({successes}), {frames} frames, {info['total_tasks']} task(s) "
+        f"to {root} (--dataset.repo_id={repo_id} --dataset.root={root})"
+    )

@@ -37,10 +37,10 @@ from lerobot.datasets.utils import (
 from lerobot.utils.constants import DEFAULT_FEATURES
 from lerobot.utils.feature_utils import _validate_feature_names
 from lerobot.utils.utils import flatten_dict
-from tqdm import tqdm
 
 from lerobot_sodp.data.writing.fast_stats import episode_stats
 from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
+from lerobot_sodp.progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ def _write_into(
     stats_acc = _StatsAccumulator()
     total_frames = 0
     ep_index = 0
-    bar = tqdm(episodes, desc=f"writing {repo_id}", unit="ep", total=total, disable=not show_progress)
+    bar = progress(episodes, desc=f"writing {repo_id}", unit="ep", total=total, disable=not show_progress)
     for episode in bar:
         arrays, length = _episode_arrays(episode, ep_index, user_keys, feats)
         task_index = tasks.setdefault(episode.task, len(tasks))
