@@ -34,6 +34,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.data.loading.collate import BatchRow, batch_rows
 from lerobot_sodp.data.loading.columns import ColumnSpec, ColumnStore, output_dtype
+from lerobot_sodp.data.local import require_local_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -315,6 +316,7 @@ def make_pretrain_dataset(
     `image_transforms`, `video_backend`, `return_uint8` and `depth_output_unit` only act on camera features,
     which the fast path never has; any other LeRobotDataset option (`lerobot_only`) selects LeRobotDataset.
     """
+    require_local_dataset(root, repo_id)
     meta = LeRobotDatasetMetadata(repo_id, root=root, revision=revision)
     why = unsupported_features(meta) + [f"option {k}" for k in lerobot_only]
     if why:
