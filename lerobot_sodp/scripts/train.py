@@ -105,19 +105,19 @@ def main() -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
     take_debug_flag(sys.argv)
-    if not interactive():
-        # LeRobot's training bar redraws with carriage returns; its loss lines are the log's progress
-        os.environ.setdefault("TQDM_DISABLE", "1")
     register_third_party_plugins()
     with one_line_errors(PROG, config_errors=True):
         cfg = _parse()
-    with one_line_errors(PROG), checked_validation(sys.argv[1:]), fast_pretrain_data():
+    with (
+        one_line_errors(PROG),
+        checked_validation(sys.argv[1:]),
+        fast_pretrain_data(),
+        plain_lines_when_logged(lerobot_train),
+    ):
         lerobot_train.train(cfg)
     last = Path(cfg.output_dir) / "checkpoints" / "last" / "pretrained_model"
     if os.environ.get("RANK", "0") == "0" and last.is_dir():
-        logger.info(
-            f"Wrote {cfg.steps} training steps to {cfg.output_dir}; the checkpoint: --policy.path={last}"
-        )
+        logger.info(f"Wrote {cfg.steps} training steps to {cfg.output_dir}; checkpoint: --policy.path={last}")
 
 
 if __name__ == "__main__":
