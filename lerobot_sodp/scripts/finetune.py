@@ -15,17 +15,50 @@ for (lerobot_sodp.finetune.launch).
 """
 
 import logging
+import math
+import os
+import sys
 import tempfile
+from contextlib import nullcontext
 from pathlib import Path
 
 from lerobot.configs import parser
 from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.utils import init_logging
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 import lerobot_sodp  # noqa: F401  (registers sodp, metaworld_state, adroit)
 import lerobot_sodp.envs.toy_target  # noqa: F401  (registers sodp_toy_target, the test env)
-from lerobot_sodp.finetune.config import FinetunePipelineConfig
+from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
+from lerobot_sodp.data.local import require_local_dataset
+from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
 from lerobot_sodp.finetune.launch import relaunch_cpu_processes, single_process_cpu_launch_warning
+from lerobot_sodp.progress import interactive
+from lerobot_sodp.scripts._help import help_requested, print_help, section_titles
+
+PROG = "lerobot-sodp-finetune"
+
+HELP = """\
+usage: lerobot-sodp-finetune --policy.path=CHECKPOINT --env.type=ENV --env.task=TASK --output_dir=DIR [flags]
+
+RL fine-tuning of a pre-trained SODP planner (PPO over the denoising chain + a BC regulariser).
+
+The flags a run needs:
+  --policy.path=DIR|HUB_ID         the pre-trained planner: a checkpoint's pretrained_model folder or a Hub id
+  --env.type=metaworld_state|adroit  the env to fine-tune in
+  --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list or mt10;
+                                   adroit: door | hammer | pen
+  --policy.device=cpu|cuda         where the planner runs (default: the checkpoint's)
+  --finetune.total_env_steps=N     the budget in env steps (default {total_env_steps})
+  --finetune.n_envs=N              parallel training envs (default {n_envs}; >= the number of tasks)
+  --output_dir=DIR                 the run folder: checkpoints/, metrics.csv, learning_curve.png
+  --resume=true                    continue the run in --output_dir from checkpoints/last
+  --finetune.reg=bc|none|kl|pretrain  the regulariser (bc: SODP's)
+  --debug                          keep the traceback of a usage error
+
+The env's own flags (--env.episode_length, ...):  lerobot-sodp-finetune --env.type=metaworld_state --help
+The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-finetune --policy.type=sodp --help
+"""
 
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
@@ -47,34 +80,95 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
         return hub.push_folder(folder, cfg.repo_id, private=cfg.private)
 
 
+def env_steps_used(row: dict) -> int:
+    """Env steps the run took, the target-buffer seeding included: metrics.csv's `env_steps` counts the
+    fine-tune rollouts and `seed_env_steps` the seeding apart."""
+    return int(float(row.get("env_steps") or 0)) + int(float(row.get("seed_env_steps") or 0))
+
+
+def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
+    """One line read back from the run folder: env steps used, the last evaluation's success with its
+    episode count and standard error, the checkpoint to give lerobot-eval."""
+    from lerobot_sodp.finetune.metrics import read_metrics
+    from lerobot_sodp.finetune.trainer import METRICS_CSV
+
+    rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
+    last = rows[-1] if rows else {}
+    evaluated = [r for r in rows if r.get("eval_success_rate") not in (None, "")]
+    if evaluated:
+        rate = float(evaluated[-1]["eval_success_rate"])
+        n = cfg.finetune.n_eval_episodes * len(cfg.env.task_names())
+        se = math.sqrt(rate * (1.0 - rate) / n) if n else float("nan")
+        success = f"final success {100 * rate:.1f}% of {n} episodes (standard error {100 * se:.1f} points)"
+    else:
+        success = "no evaluation (--finetune.eval_freq=-1)"
+    return (
+        f"Fine-tuned for {env_steps_used(last)} env steps (seeding included); {success}; "
+        f"checkpoint: --policy.path={Path(checkpoint) / 'pretrained_model'}"
+    )
+
+
 @parser.wrap()
+def _parse(cfg: FinetunePipelineConfig) -> FinetunePipelineConfig:
+    return cfg
+
+
+def check(cfg: FinetunePipelineConfig) -> None:
+    """What validate() checks, plus a reg=pretrain dataset that is not there (before any Hub lookup)."""
+    if cfg.finetune.reg == "pretrain":
+        spec = cfg.finetune.pretrain_dataset
+        require_local_dataset(spec.root, spec.repo_id, "--finetune.pretrain_dataset.root")
+    cfg.validate()
+
+
 def finetune(cfg: FinetunePipelineConfig) -> Path | None:
     from lerobot_sodp.finetune.trainer import Finetuner
 
-    trainer = Finetuner(cfg)
+    with one_line_errors(PROG):
+        trainer = Finetuner(cfg)
     warning = single_process_cpu_launch_warning(trainer.world)
     if warning:
         logging.warning(warning)
     try:
-        path = trainer.run()
+        with logs_above_the_bar():
+            path = trainer.run()
     finally:
         trainer.close()
     if trainer.is_main and path is not None:
-        logging.info(f"Final checkpoint: {path}")
         if cfg.push_to_hub:
             logging.info(f"Model pushed to {push_final(cfg, path)}")
+        logging.info(final_summary(cfg, path))
     trainer.acc.wait_for_everyone()
     trainer.acc.end_training()
     return path
 
 
+def logs_above_the_bar():
+    """On a terminal, log lines go through tqdm.write, above the fine-tune bar instead of into it."""
+    return logging_redirect_tqdm() if interactive() else nullcontext()
+
+
 def main() -> None:
+    take_debug_flag(sys.argv)
+    if help_requested(sys.argv):
+        register_third_party_plugins()
+        from lerobot_sodp.finetune import config as finetune_config
+
+        defaults = FinetuneConfig()
+        header = HELP.format(total_env_steps=defaults.total_env_steps, n_envs=defaults.n_envs)
+        print_help(header, _parse, section_titles(Path(finetune_config.__file__)))
+    if not interactive():
+        # The fine-tune bar redraws with carriage returns; in a log its per-iteration lines are the progress
+        os.environ.setdefault("TQDM_DISABLE", "1")
     init_logging()
     warning = relaunch_cpu_processes()  # returns only when there is nothing to widen (or it cannot be)
     if warning:
         logging.warning(warning)
     register_third_party_plugins()
-    finetune()
+    with one_line_errors(PROG, config_errors=True):
+        cfg = _parse()
+        check(cfg)
+    finetune(cfg)
 
 
 if __name__ == "__main__":
