@@ -28,6 +28,7 @@ from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+from lerobot_sodp.scripts._help import help_requested, print_help
 
 logger = logging.getLogger("lerobot_sodp.collect")
 
@@ -175,6 +176,27 @@ def collect_dataset(cfg: CollectConfig) -> Path:
 
 PROG = "lerobot-sodp-collect"
 
+HELP = """\
+usage: lerobot-sodp-collect --behavior=sac|scripted|random|policy --env.task=TASK [flags]
+
+Data made in our envs: SAC replay buffers (convert them with lerobot-sodp-convert --format=flat), or a
+LeRobotDataset of a behaviour's episodes.
+
+The flags a collection needs:
+  --behavior=sac|scripted|random|policy  who acts (policy: --policy.path=CHECKPOINT)
+  --env.type=metaworld_state|adroit  the env (default metaworld_state)
+  --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list, mt10 or mt50;
+                                   adroit: door | hammer | pen
+  --n_episodes=N                   episodes per task (scripted, random, policy)
+  --sac.steps=N                    SAC env steps per task (sac)
+  --root=DIR --repo_id=local/NAME  the dataset written (scripted, random, policy)
+  --output_dir=DIR                 the replay buffers and SAC models (sac)
+  --overwrite=true                 replace existing outputs
+  --debug                          keep the traceback of a usage error
+
+The env's own flags (--env.episode_length, ...):  lerobot-sodp-collect --env.type=metaworld_state --help
+"""
+
 
 @parser.wrap()
 def _parse(cfg: CollectConfig) -> CollectConfig:
@@ -196,6 +218,8 @@ def sac_summary(cfg: CollectConfig, buffers: list[Path]) -> str:
 
 def main() -> None:
     take_debug_flag(sys.argv)
+    if help_requested(sys.argv):
+        print_help(HELP, _parse)
     # draccus needs the choice type before any --env.* field: default it to metaworld_state.
     if not any(arg.startswith(("--env.type", "--config_path")) for arg in sys.argv[1:]):
         sys.argv.insert(1, "--env.type=metaworld_state")

@@ -26,6 +26,7 @@ from lerobot_sodp.data.sources.formats import READERS, Source, get_reader
 from lerobot_sodp.data.sources.select import parse_selection, select_episodes
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.data.writing.writer import Episode
+from lerobot_sodp.scripts._help import help_requested, print_help
 
 logger = logging.getLogger("lerobot_sodp.convert")
 
@@ -125,6 +126,21 @@ def convert(cfg: ConvertConfig) -> Path:
 
 PROG = "lerobot-sodp-convert"
 
+HELP = """\
+usage: lerobot-sodp-convert --format=FORMAT --input=PATH --repo_id=local/NAME --root=DIR [flags]
+
+Replay buffers in other projects' layouts -> a LeRobotDataset v3 that lerobot-sodp-train reads.
+
+The flags a conversion needs:
+  --format=mtdiff|flat|sb3|dp3_zarr  the source layout (flat: what lerobot-sodp-collect --behavior=sac writes)
+  --input=PATH                     the source folder or file
+  --select=all|first:F|last:F      whole episodes from the start (end) of each task's buffer, F of it
+  --repo_id=local/NAME             the dataset id (--dataset.repo_id of the training run)
+  --root=DIR                       the dataset folder (--dataset.root of the training run)
+  --overwrite=true                 replace an existing --root
+  --debug                          keep the traceback of a usage error
+"""
+
 
 @draccus.wrap()
 def _parse(cfg: ConvertConfig) -> ConvertConfig:
@@ -133,6 +149,8 @@ def _parse(cfg: ConvertConfig) -> ConvertConfig:
 
 def main() -> None:
     take_debug_flag(sys.argv)
+    if help_requested(sys.argv):
+        print_help(HELP, _parse)
     init_logging()
     with one_line_errors(PROG, config_errors=True):
         cfg = _parse()

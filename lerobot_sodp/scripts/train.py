@@ -25,8 +25,29 @@ from lerobot_sodp.cli_errors import UsageError, one_line_errors, take_debug_flag
 from lerobot_sodp.data.loading.training import fast_pretrain_data
 from lerobot_sodp.data.local import require_local_dataset
 from lerobot_sodp.progress import interactive
+from lerobot_sodp.scripts._help import help_requested, print_help
 
 PROG = "lerobot-sodp-train"
+
+HELP = """\
+usage: lerobot-sodp-train --config_path=policies/PRESET.json --dataset.repo_id=local/NAME --dataset.root=DIR
+                          --output_dir=DIR [flags]
+
+lerobot-train with SODP's in-memory data path: the same flags, presets, checkpoints and --resume=true.
+
+The flags a pre-training run needs:
+  --config_path=policies/sodp_metaworld_state.json  a preset (run from the repository root), or
+  --policy.type=sodp               no preset (then also --policy.push_to_hub=false and a --batch_size)
+  --dataset.repo_id=local/NAME     the dataset id lerobot-sodp-convert / -collect wrote (--repo_id)
+  --dataset.root=DIR               its folder (--root)
+  --policy.device=cpu|cuda         where the planner trains
+  --steps=N  --batch_size=N        the budget (the preset: 100000 steps of 256)
+  --output_dir=DIR                 checkpoints/ and logs (must not exist unless --resume=true)
+  --log_freq=N                     loss every N steps (default: at least every twentieth of --steps)
+  --debug                          keep the traceback of a usage error
+
+The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-train --policy.type=sodp --help
+"""
 LOG_LINES_PER_RUN = 20
 
 logger = logging.getLogger("lerobot_sodp.train")
@@ -106,6 +127,8 @@ def main() -> None:
 
     take_debug_flag(sys.argv)
     register_third_party_plugins()
+    if help_requested(sys.argv):
+        print_help(HELP, _parse)
     with one_line_errors(PROG, config_errors=True):
         cfg = _parse()
     with (
