@@ -22,12 +22,15 @@ BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
 @PreTrainedConfig.register_subclass("sodp")
 @dataclass
 class SODPConfig(PreTrainedConfig):
-    # Inputs / output structure. The predicted chunk starts at the oldest observation step (LeRobot's
-    # Diffusion Policy convention); `n_action_steps` of it are executed, starting at the current step.
+    # Observation steps the planner conditions on (the chunk starts at the oldest of them, LeRobot's Diffusion
+    # Policy convention).
     n_obs_steps: int = 2
+    # Length of the predicted action chunk.
     horizon: int = 8
+    # Actions of each chunk executed before the next is planned, starting at the current step.
     n_action_steps: int = 4
 
+    # Normalisation per feature type (VISUAL, STATE, ENV, ACTION): LeRobot's NormalizationMode names.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,
@@ -40,9 +43,11 @@ class SODPConfig(PreTrainedConfig):
     # in DP3. True min-max normalises them per coordinate like any STATE feature (LeRobot's default).
     normalize_pointcloud: bool = False
 
-    # Observation encoders (DP3 sizes). The state MLP maps each state vector S -> ... -> last dim.
+    # Hidden and output widths of the state encoder MLP (DP3's sizes): each state vector S -> ... -> last dim.
     state_encoder_dims: tuple[int, ...] = (64, 64)
+    # Per-point MLP widths of the DP3 point-cloud encoder, max-pooled over points.
     pointcloud_encoder_dims: tuple[int, ...] = (64, 128, 256)
+    # Width of the point-cloud embedding after the encoder's projection.
     pointcloud_out_dim: int = 64
     # Use xyz only even when the dataset stores (N, 6) xyz+rgb points.
     pointcloud_use_rgb: bool = False
@@ -51,42 +56,64 @@ class SODPConfig(PreTrainedConfig):
     # ~1.5M parameters, < 2 ms per executed action on one core) or "unet" (FiLM-conditioned 1-D temporal UNet;
     # DP3's "simple" sizes below, ~12M parameters, for GPUs: see policies/sodp_metaworld_unet.json).
     denoiser: str = "mlp"
+    # mlp: width of the residual blocks.
     mlp_hidden_dim: int = 384
+    # mlp: number of residual blocks.
     mlp_n_layers: int = 4
+    # unet: channels of each down-sampling level.
     down_dims: tuple[int, ...] = (128, 256, 384)
+    # unet: 1-D convolution kernel size.
     kernel_size: int = 5
+    # unet: GroupNorm groups.
     n_groups: int = 8
+    # Width of the diffusion-step (timestep) embedding.
     diffusion_step_embed_dim: int = 128
+    # unet: FiLM predicts a scale and a bias from the conditioning (False: a bias only).
     use_film_scale_modulation: bool = True
 
-    # Noise schedule (epsilon prediction, DDPM training).
+    # Diffusion steps of training (epsilon prediction, DDPM).
     num_train_timesteps: int = 100
+    # Noise schedule: squaredcos_cap_v2 (cosine), linear or scaled_linear.
     beta_schedule: str = "squaredcos_cap_v2"
+    # First beta of the linear schedules.
     beta_start: float = 0.0001
+    # Last beta of the linear schedules.
     beta_end: float = 0.02
+    # Clip the predicted clean chunk to [-clip_sample_range, clip_sample_range] at every step.
     clip_sample: bool = True
+    # Bound of that clip (actions are min-max normalised to [-1, 1]).
     clip_sample_range: float = 1.0
 
     # Inference: DDIM over `num_inference_steps` evenly spaced steps; eta=0 is deterministic given the noise.
     num_inference_steps: int = 10
+    # DDIM's eta at inference (0: deterministic given the initial noise).
     ddim_eta: float = 0.0
     # Stochastic sampler used to record denoising chains for RL fine-tuning: DDIM with this eta and a floor on
     # the per-step std so exploration never vanishes (DPPO uses 0.1).
     chain_eta: float = 1.0
+    # Floor on that sampler's per-denoising-step std (> 0: PPO needs the last step's log-prob).
     chain_min_std: float = 0.1
 
     # EMA of the weights, used for inference. `ema_power` warms the decay up as (1 + step/10)^-power.
     use_ema: bool = True
+    # Largest EMA decay.
     ema_decay: float = 0.995
+    # Warm-up power: the decay at step t is min(ema_decay, 1 - (1 + t)^-ema_power).
     ema_power: float = 0.75
 
     # Training presets (lerobot-train's optimizer/scheduler come from here; set them as --policy.*).
     optimizer_lr: float = 1e-4
+    # AdamW betas.
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    # AdamW epsilon.
     optimizer_eps: float = 1e-8
+    # AdamW weight decay.
     optimizer_weight_decay: float = 1e-6
+    # Gradient-norm clip of pre-training.
     optimizer_grad_clip_norm: float = 10.0
+    # Learning-rate schedule (diffusers' get_scheduler name), after the warm-up.
     scheduler_name: str = "cosine"
+    # Linear warm-up steps of the learning rate.
     scheduler_warmup_steps: int = 500
 
     def __post_init__(self) -> None:
