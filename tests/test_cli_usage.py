@@ -51,7 +51,8 @@ def test_train_on_a_missing_local_root_names_the_missing_info_json(tmp_path):
     missing = tmp_path / "scripted"
     res = run_cli(
         ["lerobot-sodp-train", "--policy.type=sodp", "--policy.push_to_hub=false",
-         "--dataset.repo_id=local/x", f"--dataset.root={missing}", "--policy.device=cpu", f"--output_dir={tmp_path / 'O'}"],
+         "--dataset.repo_id=local/x", f"--dataset.root={missing}", "--policy.device=cpu",
+         f"--output_dir={tmp_path / 'O'}"],
         env={"HF_DATASETS_OFFLINE": "1"},
     )  # fmt: skip
     line = assert_one_line_error(res, f"{missing}/meta/info.json not found", "--dataset.root")

@@ -93,6 +93,8 @@ def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
     from lerobot_sodp.finetune.trainer import METRICS_CSV
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
+    last_link = Path(cfg.output_dir) / "checkpoints" / "last"  # the name lerobot-eval is given in the README
+    named = last_link if last_link.resolve() == Path(checkpoint).resolve() else Path(checkpoint)
     last = rows[-1] if rows else {}
     evaluated = [r for r in rows if r.get("eval_success_rate") not in (None, "")]
     if evaluated:
@@ -104,7 +106,7 @@ def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
         success = "no evaluation (--finetune.eval_freq=-1)"
     return (
         f"Fine-tuned for {env_steps_used(last)} env steps (seeding included); {success}; "
-        f"checkpoint: --policy.path={Path(checkpoint) / 'pretrained_model'}"
+        f"checkpoint: --policy.path={named / 'pretrained_model'}"
     )
 
 
