@@ -3,7 +3,7 @@
 A `UsageError` is raised where we know the cause is what the user asked for (a path that is not there, an
 unknown task, a bad option value). At our console scripts' entry points, `one_line_errors` turns it, and
 the ValueError / OSError draccus wraps while it parses a config (a `__post_init__` check), into
-`<prog>: error: <message>` on stderr and exit status 2, with no traceback. For LeRobot's own CLIs
+`<prog>: error: <message>` on stderr and exit status 1, with no traceback. For LeRobot's own CLIs
 (lerobot-train, lerobot-eval) on our configs, `install_excepthook` does the same for a `UsageError` only:
 every other exception keeps its traceback. `--debug` on our scripts, or `LEROBOT_SODP_DEBUG=1`, keeps the
 traceback of a user error too.
@@ -17,7 +17,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 DEBUG_ENV = "LEROBOT_SODP_DEBUG"
-EXIT_USAGE = 2  # argparse's status for a bad command line
 
 
 class UsageError(ValueError):
@@ -87,8 +86,7 @@ def one_line_errors(prog: str, config_errors: bool = False) -> Iterator[None]:
         message = usage_message(exc, config_errors)
         if message is None or debug_requested():
             raise
-        print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
-        sys.exit(EXIT_USAGE)
+        sys.exit(f"{prog}: error: {message}")  # printed to stderr, exit status 1
 
 
 def install_excepthook() -> None:
