@@ -21,11 +21,14 @@ from pathlib import Path
 from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
+from lerobot.utils.utils import init_logging
 
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
+from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.config_loading import load_policy_config
-from lerobot_sodp.data.writing.output import DatasetOutputConfig
+from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+from lerobot_sodp.scripts._help import help_requested, print_help
 
 logger = logging.getLogger("lerobot_sodp.collect")
 
@@ -147,7 +150,7 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     """Roll out the behaviour and write a LeRobotDataset; return its root."""
     from lerobot_sodp.data.collection.collectors import collect_episodes, env_features
 
-    cfg.refuse_existing_root()  # before the slow rollouts
+    cfg.refuse_existing_root()  # before the slow rollouts (DatasetOutputConfig raises a UsageError)
     tasks = cfg.env.task_names()
     probe = cfg.env.make_single_env(tasks[0])
     features = env_features(probe)
@@ -171,24 +174,66 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     return cfg.write(episodes, fps=cfg.env.fps, features=features, provenance=provenance, show_progress=False)
 
 
+PROG = "lerobot-sodp-collect"
+
+HELP = """\
+usage: lerobot-sodp-collect --behavior=sac|scripted|random|policy --env.task=TASK [flags]
+
+Data made in our envs: SAC replay buffers (convert them with lerobot-sodp-convert --format=flat), or a
+LeRobotDataset of a behaviour's episodes.
+
+The flags a collection needs:
+  --behavior=sac|scripted|random|policy  who acts (policy: --policy.path=CHECKPOINT)
+  --env.type=metaworld_state|adroit  the env (default metaworld_state)
+  --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list, mt10 or mt50;
+                                   adroit: door | hammer | pen
+  --n_episodes=N                   episodes per task (scripted, random, policy)
+  --sac.steps=N                    SAC env steps per task (sac)
+  --root=DIR --repo_id=local/NAME  the dataset written (scripted, random, policy)
+  --output_dir=DIR                 the replay buffers and SAC models (sac)
+  --overwrite=true                 replace existing outputs
+  --debug                          keep the traceback of a usage error
+
+The env's own flags (--env.episode_length, ...):  lerobot-sodp-collect --env.type=metaworld_state --help
+"""
+
+
 @parser.wrap()
-def _main(cfg: CollectConfig) -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        if cfg.behavior == "sac":
-            collect_sac(cfg)
-        else:
-            root = collect_dataset(cfg)
-            logger.info(f"Wrote the {cfg.behavior} dataset to {root}")
-    except (FileExistsError, ValueError) as err:
-        sys.exit(f"lerobot-sodp-collect: error: {err}")
+def _parse(cfg: CollectConfig) -> CollectConfig:
+    return cfg
+
+
+def sac_summary(cfg: CollectConfig, buffers: list[Path]) -> str:
+    """One line: each task's replay buffer and SAC model file, and the flag that converts them."""
+    files = []
+    for path in buffers:
+        model = path.parent / f"{path.stem}_sac.zip"
+        files.append(f"{path.name} + {model.name}" if model.exists() else path.name)
+    fmt = "dp3_zarr" if cfg.env.type == "adroit" else "flat"
+    return (
+        f"Wrote {len(buffers)} SAC replay buffer(s) of {cfg.sac.steps} steps each to {cfg.output_dir}: "
+        f"{', '.join(files)} (next: lerobot-sodp-convert --format={fmt} --input=...)"
+    )
 
 
 def main() -> None:
+    take_debug_flag(sys.argv)
+    if help_requested(sys.argv):
+        print_help(HELP, _parse)
     # draccus needs the choice type before any --env.* field: default it to metaworld_state.
     if not any(arg.startswith(("--env.type", "--config_path")) for arg in sys.argv[1:]):
         sys.argv.insert(1, "--env.type=metaworld_state")
-    _main()
+    init_logging()
+    with one_line_errors(PROG, config_errors=True):
+        cfg = _parse()
+    if cfg.behavior == "sac":
+        with one_line_errors(PROG):  # a bad task or an existing output is the user's; a crash is not
+            buffers = collect_sac(cfg)
+        logger.info(sac_summary(cfg, buffers))
+    else:
+        with one_line_errors(PROG):
+            root = collect_dataset(cfg)
+        logger.info(dataset_summary(root, cfg.repo_id))
 
 
 if __name__ == "__main__":
