@@ -5,8 +5,8 @@
 One fp32 rollout of the fine-tuner (real observations and denoising chains), then every (chunk, fine-tuned
 step) pair's log-probability recomputed under fp32 and under bf16 autocast. Prints the per-dimension
 log-ratio error |log pi_bf16 - log pi_fp32| / dims (what the clip range bounds), its mean, 99th percentile and
-maximum, against the clip range; and, for a bf16 rollout recomputed in bf16 with another minibatch layout,
-how far the first epoch's ratios are from 1.
+maximum, against the clip range; and how far from 1 the first epoch's ratios are (the rollout's fp32 old
+log-probs against the bf16 update, in another minibatch layout than the rollout's).
 """
 
 import argparse
@@ -60,19 +60,17 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        fp32, pairs, _ = rollout_pairs(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
-        bf16, pairs16, old16 = rollout_pairs(
-            args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b"
-        )
+        fp32, pairs, old = rollout_pairs(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
+        bf16, _, _ = rollout_pairs(args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b")
     scale, clip = fp32.log_prob_scale, fp32.clip_eps
     with torch.no_grad():
         err = (bf16.chain.pair_log_probs(*pairs) - fp32.chain.pair_log_probs(*pairs)).abs() * scale
-        obs, x_t, x_next, k = pairs16
+        obs, x_t, x_next, k = pairs
         perm = torch.randperm(len(k))  # another minibatch layout than the rollout's
         new = bf16.chain.pair_log_probs(
             {key: v[perm] for key, v in obs.items()}, x_t[perm], x_next[perm], k[perm]
         )
-    start = ((new - old16[perm]) * scale).abs()
+    start = ((new - old[perm]) * scale).abs()
     print(
         f"planner {args.policy_path}, {args.task}, {len(k)} (chunk, step) pairs of "
         f"{fp32.chain.num_steps} DDIM steps, {int(1 / scale)} dims per log-prob; "
@@ -84,7 +82,7 @@ def main() -> None:
         f"(max / smallest clip = {err.max() / clip.min():.2f})"
     )
     print(
-        f"bf16 rollout, bf16 recompute in another layout: |log ratio| per dimension mean {start.mean():.2e}, "
+        f"fp32 rollout, bf16 update in another layout: |log ratio| per dimension mean {start.mean():.2e}, "
         f"max {start.max():.2e} (the first epoch's ratios are 1 within {start.max().exp() - 1:.1e})"
     )
 

@@ -34,7 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from reproduce_lib.plan import TABLES, Plan, build_plan  # noqa: E402
-from reproduce_lib.presets import PRESETS, Preset  # noqa: E402
+from reproduce_lib.presets import CORE_VARIANTS, PRESETS, Preset  # noqa: E402
 from reproduce_lib.report import rewrite_report, write_report  # noqa: E402
 from reproduce_lib.results import RESULTS, read_results  # noqa: E402
 from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
@@ -77,6 +77,21 @@ def hold_work_lock(work: Path):
     return fh
 
 
+def core_steps(plan: Plan) -> list[Step]:
+    """The core comparison's fine-tunes and evaluations, the multi-task planner's evaluations, and every step
+    they depend on, in plan order."""
+    multi = plan.planners["multi"].step
+    core = {s.name for s in plan.find(kind="finetune", planner="multi") if s.meta["variant"] in CORE_VARIANTS}
+    wanted = core | {s.name for s in plan.find(kind="eval") if s.meta["model"] in core | {multi}}
+    todo = list(wanted)
+    while todo:
+        for dep in plan.steps[todo.pop()].deps:
+            if dep not in wanted:
+                wanted.add(dep)
+                todo.append(dep)
+    return [s for s in plan.steps.values() if s.name in wanted]
+
+
 def parse_tables(spec: str) -> tuple[str, ...]:
     """'main' is always included; the order of TABLES is kept."""
     wanted = {t.strip() for t in spec.split(",") if t.strip()} | {"main"}
@@ -96,6 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results_dir", type=Path, help="default: eval/results/<preset>")
     ap.add_argument("--parallel", type=int, help="cores to use at once (default: the preset's)")
     ap.add_argument(
+        "--core_only",
+        action="store_true",
+        help="run only the core comparison (SODP, PPO alone, BC-only from the multi-task planner), the "
+        "pre-trained planner's evaluations and what they need; the report shows the other rows as '-'",
+    )
+    ap.add_argument(
         "--report_only",
         action="store_true",
         help="rewrite the report from the finished steps (from results.json when the work folder has none)",
@@ -106,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     results = args.results_dir or REPO_ROOT / "eval" / "results" / preset.name
     work = results / "work"
     plan = build_plan(preset, tables, work)
-    steps = list(plan.steps.values())
+    steps = core_steps(plan) if args.core_only else list(plan.steps.values())
     slots = args.parallel or preset.parallel
     print(f"preset {preset.name}: {len(steps)} steps, tables {','.join(tables)}, {slots} cores, work {work}")
     if args.dry_run:

@@ -156,12 +156,14 @@ def test_finetune_summary_reads_the_run_folder(pretrained, tmp_path):
         ["lerobot-sodp-finetune", f"--policy.path={pretrained}", "--env.type=sodp_toy_target",
          "--env.episode_length=8", "--finetune.n_envs=2", "--finetune.async_envs=false",
          "--finetune.total_env_steps=32", "--finetune.n_init_episodes=2", "--finetune.minibatch_size=8",
-         "--finetune.n_eval_episodes=4", "--policy.device=cpu", f"--output_dir={out}"],
+         "--finetune.n_eval_episodes=2", "--finetune.final_eval_episodes=4", "--policy.device=cpu",
+         f"--output_dir={out}"],
         timeout=300,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(out / "metrics.csv")
-    used = int(rows[-1]["env_steps"]) + int(rows[-1]["seed_env_steps"])
+    used = int(rows[-1]["env_steps"])  # every env step, the seeding included
+    assert int(rows[-1]["eval_episodes"]) == 4  # the final evaluation's own episode count
     rate = float(rows[-1]["eval_success_rate"])
     se = math.sqrt(rate * (1 - rate) / 4)
     assert last_line(res).endswith(

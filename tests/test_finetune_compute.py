@@ -88,7 +88,7 @@ def test_minibatch_size_counts_pairs(pretrained, tmp_path):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_precision_sets_the_denoiser_dtype_of_the_rollout_and_the_update(pretrained, tmp_path, precision):
+def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, precision):
     trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="bc", precision=precision))
     seen = set()
     hook = trainer.policy.model.denoiser.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
@@ -102,7 +102,8 @@ def test_precision_sets_the_denoiser_dtype_of_the_rollout_and_the_update(pretrai
         adv, ret, _ = trainer.advantages(st)
         trainer.update(st, adv, ret)
         expected = {torch.bfloat16 if precision == "bf16" else torch.float32}
-        assert rollout_dtypes == expected and seen == expected  # sampler, PPO and BC alike
+        assert seen == expected  # PPO and BC alike
+        assert rollout_dtypes == {torch.float32}  # the sampler runs fp32 whatever the update's precision
         # the master weights, the optimizer state and the stored log-probs stay fp32
         assert all(p.dtype == torch.float32 for p in trainer.planner_params)
         state = trainer.optimizers["planner"].state_dict()["state"]
@@ -113,7 +114,7 @@ def test_precision_sets_the_denoiser_dtype_of_the_rollout_and_the_update(pretrai
         trainer.close()
 
 
-def test_bf16_log_ratios_stay_within_the_measured_error_and_start_at_one(pretrained, tmp_path):
+def test_bf16_log_ratios_stay_within_the_measured_error_of_fp32(pretrained, tmp_path):
     runs = {}
     for precision in ("fp32", "bf16"):
         trainer = Finetuner(make_cfg(pretrained, tmp_path / precision, reg="none", precision=precision))
@@ -131,14 +132,15 @@ def test_bf16_log_ratios_stay_within_the_measured_error_and_start_at_one(pretrai
     err = (lp16 - lp32).abs() * fp32.log_prob_scale
     assert 0 < err.max() <= BF16_LOG_RATIO_MAX and err.mean() <= BF16_LOG_RATIO_MEAN
     assert err.max() < fp32.clip_eps.min() / 2  # small against the clip
-    # bf16 rollout, bf16 update: the first epoch's ratios are 1, whatever the minibatch composition
-    _, _, old16, chunk, k, pair_obs, x_t, x_next = runs["bf16"][1]
+    # the fp32 rollout's old log-probs against a bf16 update in another minibatch layout: the first epoch's
+    # ratios start at 1 within the same error
     perm = torch.randperm(len(k))[:37]
     with torch.no_grad():
         sub_obs = {key: v[perm] for key, v in pair_obs.items()}
         new = bf16.chain.pair_log_probs(sub_obs, x_t[perm], x_next[perm], k[perm])
-    ratio = ((new - old16[chunk[perm], k[perm]]) * bf16.log_prob_scale).exp()
-    assert torch.allclose(ratio, torch.ones_like(ratio), atol=1e-5)
+    ratio = ((new - old32[chunk[perm], k[perm]]) * bf16.log_prob_scale).exp()
+    assert torch.allclose(ratio, torch.ones_like(ratio), atol=math.exp(BF16_LOG_RATIO_MAX) - 1)
+    assert not torch.allclose(ratio, torch.ones_like(ratio), atol=1e-6)  # bf16 did change the rounding
 
 
 def test_precision_auto_follows_the_hardware():
@@ -293,3 +295,18 @@ def test_bad_compute_options_are_refused_with_the_flag_named(pretrained, tmp_pat
     cfg = make_cfg(pretrained, tmp_path / "b", ddim_steps=4, ft_denoising_steps=5)
     with pytest.raises(ValueError, match="ft_denoising_steps=5 exceeds the chain's 4 DDIM steps"):
         cfg.validate()
+
+
+def test_the_final_evaluation_runs_final_eval_episodes_and_says_so(pretrained, tmp_path, caplog):
+    out = tmp_path / "run"
+    cfg = make_cfg(pretrained, out, reg="none", total_env_steps=64, eval_freq=1, n_eval_episodes=1,
+                   final_eval_episodes=3)  # fmt: skip
+    trainer = Finetuner(cfg)
+    try:
+        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.trainer"):
+            trainer.run()
+    finally:
+        trainer.close()
+    rows = read_metrics(out / "metrics.csv")
+    assert [r["eval_episodes"] for r in rows] == ["1", "1", "3"]  # pre-trained, during the run, final
+    assert "(3 episodes)" in caplog.text and "success_rate=" in caplog.text

@@ -53,6 +53,8 @@ def make_cfg(
         torch_threads=1,
         critic_warmup_iterations=0,
         ddim_steps=None,  # the toy planner's own 10 steps (its tests' outcomes are tuned to them)
+        clip_eps_base=None,  # one clip range and no KL stop: the toy tests' steps are large on purpose
+        target_kl=None,
     )
     env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
     return FinetunePipelineConfig(

@@ -501,3 +501,24 @@ def test_committed_reports_render_again_unchanged(rp, preset):
 
     folder = REPO_ROOT / "eval" / "results" / preset
     assert render_report(rp.read_results(folder)) == (folder / "report.md").read_text()
+
+
+def test_core_only_runs_the_core_comparison_and_what_it_needs(rp, tmp_path):
+    p = rp.PRESETS["cpu-small"]
+    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+    steps = rp.core_steps(plan)
+    kinds = {
+        k: [s for s in steps if s.meta["kind"] == k] for k in ("sac", "data", "pretrain", "finetune", "eval")
+    }
+    assert {k: len(v) for k, v in kinds.items()} == {
+        "sac": 4,
+        "data": 1,
+        "pretrain": 1,
+        "finetune": 27,
+        "eval": 29,
+    }
+    assert {s.meta["variant"] for s in kinds["finetune"]} == {"bc", "none", "bc_only"}
+    assert all(s.meta["steps"] == p.sac_steps for s in kinds["sac"])  # the data runs, not the SAC baselines
+    names = {s.name for s in steps}
+    assert all(set(s.deps) <= names for s in steps)  # every dependency is in the selection
+    assert [s.name for s in steps] == [s.name for s in plan.steps.values() if s.name in names]  # plan order

@@ -186,8 +186,8 @@ class CpuSmall(Preset):
     seeds, kl, pretrain and SODP from the single-task planners on 2. Cost in core-minutes (its measured
     parts are in the report's cost table and eval/README.md): SAC data 4 x 6; the SAC-from-scratch baseline,
     100k env steps on 3 tasks, 3 x ~25; pre-training 14 + 3 x 9; 45 fine-tunes of 25 iterations x 8 envs x
-    500 env steps, ~8 min each when two share the cores (~4 core-min each); 49 lerobot-evals of 20 episodes,
-    ~0.5 min each. About 4 hours on 2 cores."""
+    500 env steps, ~4 min each when two share the cores (~2 core-min each, the target-buffer seeding
+    inside the budget); 53 lerobot-evals of 50 episodes, ~1.5 min each. About 3 hours on 2 cores."""
 
     name: str = "cpu-small"
     pretrain_tasks: tuple[str, ...] = ("reach-v3", "drawer-close-v3", "button-press-topdown-v3", "push-v3")
@@ -201,6 +201,8 @@ class CpuSmall(Preset):
     # SAC from scratch at the fine-tune budget: one seed (3 x 100k SAC steps is already ~75 core-minutes).
     sac_baseline_seeds: tuple[int, ...] | None = (0,)
     ft_eval_freq: int = 5
+    # 50 lerobot-eval episodes per checkpoint and task: at 20, two standard errors of one cell are ~20 points.
+    eval_episodes: int = 50
     # Its committed run pre-trained through lerobot-train (before lerobot-sodp-train existed); the step cache
     # keys on the command, so this keeps those cached planners valid.
     train_command: str = "lerobot-train"

@@ -41,6 +41,7 @@ class PretrainDatasetConfig:
 @dataclass
 class FinetuneConfig:
     # ---- Rollouts
+
     # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks). With
     # several tasks env i runs the (i mod n_tasks)-th task, so n_envs must be >= the number of tasks.
     n_envs: int = 8
@@ -69,6 +70,7 @@ class FinetuneConfig:
     running_reward_scale: bool = True
 
     # ---- Denoising chain
+
     # DDIM steps of the chain that is sampled and fine-tuned (the checkpoint then runs this many at inference
     # too); fewer than pre-training used costs proportionally less in the rollout and the update (DPPO
     # fine-tunes 5). None = the planner's own num_inference_steps.
@@ -85,6 +87,7 @@ class FinetuneConfig:
     logprob_min: float | None = -5.0
 
     # ---- Objective
+
     # `ppo`: clipped surrogate over the denoising chain + regulariser; `bc_only`: the regulariser alone.
     objective: str = "ppo"
     # `gae`: GAE over chunks with a state critic (DPPO); `whiten`: the per-batch whitened chunk reward alone
@@ -105,8 +108,9 @@ class FinetuneConfig:
     # 0.01 at this budget: eval/README.md).
     clip_eps: float = 0.05
     # Clip range at the noisiest fine-tuned step; the steps in between interpolate exponentially (DPPO:
-    # early steps' ratios are sharp). None = clip_eps at every step.
-    clip_eps_base: float | None = None
+    # early steps' ratios are sharp; with it PPO alone kept its learning curve best: eval/README.md, "PPO
+    # alone"). None = clip_eps at every step.
+    clip_eps_base: float | None = 0.01
     # Rate of that exponential interpolation.
     clip_eps_rate: float = 3.0
     # Advantage discount per denoising step: step i of K' (noisiest first) is weighted gamma^(K'-1-i) (DPPO).
@@ -132,10 +136,12 @@ class FinetuneConfig:
     # shrink the planner's step).
     max_grad_norm: float = 1.0
     # KL control: the update stops (this and the remaining epochs) at the first minibatch whose approx-KL to
-    # the rollout's policy exceeds this, before its gradient step (None = never).
-    target_kl: float | None = None
+    # the rollout's policy exceeds this, before its gradient step (None = never). A guard against the rare
+    # large step: it binds in few iterations (eval/README.md, "PPO alone").
+    target_kl: float | None = 0.01
 
     # ---- Regulariser (SODP's contribution is `bc`)
+
     # `bc`: L_pre on the target buffer; `none`; `kl`: per-step Gaussian KL to the frozen pre-trained model;
     # `pretrain`: L_pre on the pre-training dataset.
     reg: str = "bc"
@@ -164,10 +170,14 @@ class FinetuneConfig:
     pretrain_dataset: PretrainDatasetConfig = field(default_factory=PretrainDatasetConfig)
 
     # ---- Evaluation, checkpoints, logging
+
     # Evaluate with deterministic DDIM every this many iterations (0 = only at the end; -1 = never).
     eval_freq: int = 10
-    # Evaluation episodes per task (on separate envs, fixed seeds).
+    # Evaluation episodes per task (on separate envs, fixed seeds) of the evaluations during the run.
     n_eval_episodes: int = 10
+    # Episodes per task of the run's final evaluation, as many as the README's lerobot-eval runs, so that the
+    # two agree within noise on the same checkpoint (None = n_eval_episodes).
+    final_eval_episodes: int | None = 50
     # Parallel evaluation envs per task; None = min(n_envs // n_tasks, n_eval_episodes), at least 1.
     n_eval_envs: int | None = None
     # Save a checkpoint every this many iterations (0 = only at the end).
@@ -357,7 +367,10 @@ class FinetunePipelineConfig:
         if self.finetune.reg == "pretrain":
             from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
+            from lerobot_sodp.data.local import require_local_dataset
+
             spec = self.finetune.pretrain_dataset
+            require_local_dataset(spec.root, spec.repo_id, "--finetune.pretrain_dataset.root")
             meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
             check_planner_fits_dataset(
                 self.policy, meta.features, f"--finetune.pretrain_dataset.root={spec.root}"

@@ -38,6 +38,7 @@ COLUMNS = (
     "target_buffer_size",
     "target_buffer_episodes",
     "eval_success_rate",
+    "eval_episodes",
     "eval_return",
     "env_restarts",
     "env_steps_per_s",

@@ -48,6 +48,7 @@ from lerobot_sodp.finetune.rollout import (
     make_chunk_vector_env,
 )
 from lerobot_sodp.finetune.tasks import TaskReturnScalers, assign_tasks, task_columns, whiten_per_task
+from lerobot_sodp.progress import interactive
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +66,18 @@ def update_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def log_line(row: dict) -> str:
+    """A metrics row as one log line; each success rate says how many episodes it is over."""
+    counts = {"success_rate": row.get("episodes"), "eval_success_rate": row.get("eval_episodes")}
+    parts = []
+    for k, v in row.items():
+        text = f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+        if counts.get(k) is not None:
+            text += f" ({counts[k]} episodes)"
+        parts.append(text)
+    return " ".join(parts)
 
 
 class Finetuner:
@@ -521,22 +534,26 @@ class Finetuner:
         )
         return out
 
-    def evaluate(self) -> dict[str, float]:
+    def evaluate(self, final: bool = False) -> dict[str, float]:
+        """Deterministic evaluation: n_eval_episodes per task during the run, final_eval_episodes at its end
+        (the protocol of the README's lerobot-eval); `eval_episodes` says how many were scored."""
         ft = self.ft
+        episodes = (ft.final_eval_episodes or ft.n_eval_episodes) if final else ft.n_eval_episodes
         if self.eval_env is None:  # the env config's own episode ends, as lerobot-eval runs them
             per_task = ft.n_eval_envs or max(1, min(ft.n_envs // len(self.tasks), ft.n_eval_episodes))
             self.eval_env_tasks = assign_tasks(self.tasks, per_task * len(self.tasks))
             self.eval_env = self._make_env(self.eval_env_tasks)
-        return evaluate(
+        result = evaluate(
             self.eval_env,
             self.policy,
             self.adapter,
             self.postprocessor,
-            ft.n_eval_episodes,
+            episodes,
             seed=self.cfg.seed + 1_000_000,
             timeout=ft.env_timeout_s,
             env_tasks=self.eval_env_tasks,
         )
+        return {**result, "eval_episodes": episodes * len(self.tasks)}
 
     def save(self) -> Path | None:
         when = f"at env step {self.counters.env_steps}"
@@ -657,7 +674,7 @@ class Finetuner:
         previous = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         progress = tqdm(
             total=ft.total_env_steps, initial=min(self.counters.env_steps, ft.total_env_steps), unit="step",
-            desc="fine-tune", disable=not self.is_main, dynamic_ncols=True,
+            desc="fine-tune", disable=not self.is_main or not interactive(), dynamic_ncols=True,
         )  # fmt: skip
         last_saved_iteration = self.counters.iteration if self.cfg.resume else -1
         path = ckpt.last_checkpoint_dir(self.output_dir).resolve() if self.cfg.resume else None
@@ -680,7 +697,7 @@ class Finetuner:
                 due_eval = train and ft.eval_freq > 0 and self.counters.train_iterations % ft.eval_freq == 0
                 if due_eval or (done and ft.eval_freq >= 0):
                     if self.is_main:
-                        row.update(self.evaluate())
+                        row.update(self.evaluate(final=done))
                     self.procs.barrier()
                 if self.is_main:
                     self.metrics.append(row)
@@ -689,11 +706,7 @@ class Finetuner:
                     if "eval_success_rate" in row:
                         postfix["eval"] = f"{row['eval_success_rate']:.2f}"
                     progress.set_postfix(postfix)
-                    logger.info(
-                        " ".join(
-                            f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
-                        )
-                    )
+                    logger.info(log_line(row))
                 due_save = train and ft.save_freq > 0 and self.counters.train_iterations % ft.save_freq == 0
                 if due_save or done or stop:
                     path, saved = self.save(), True

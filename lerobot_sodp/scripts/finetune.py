@@ -81,9 +81,9 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
 
 
 def env_steps_used(row: dict) -> int:
-    """Env steps the run took, the target-buffer seeding included: metrics.csv's `env_steps` counts the
-    fine-tune rollouts and `seed_env_steps` the seeding apart."""
-    return int(float(row.get("env_steps") or 0)) + int(float(row.get("seed_env_steps") or 0))
+    """Env steps the run took: metrics.csv's `env_steps` counts them all, the target-buffer seeding included
+    (`seed_env_steps` says how many of them were seeding)."""
+    return int(float(row.get("env_steps") or 0))
 
 
 def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
@@ -99,7 +99,7 @@ def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
     evaluated = [r for r in rows if r.get("eval_success_rate") not in (None, "")]
     if evaluated:
         rate = float(evaluated[-1]["eval_success_rate"])
-        n = cfg.finetune.n_eval_episodes * len(cfg.env.task_names())
+        n = int(float(evaluated[-1]["eval_episodes"]))
         se = math.sqrt(rate * (1.0 - rate) / n) if n else float("nan")
         success = f"final success {100 * rate:.1f}% of {n} episodes (standard error {100 * se:.1f} points)"
     else:
