@@ -81,6 +81,12 @@ def main() -> None:
         f"p99 {err.quantile(0.99):.2e}, max {err.max():.2e} "
         f"(max / smallest clip = {err.max() / clip.min():.2f})"
     )
+    for step in range(len(clip)):  # the clip range differs per denoising step: the error against each one
+        e = err[k == step]
+        print(
+            f"  fine-tuned step {step} (noisiest first): error mean {e.mean():.2e}, max {e.max():.2e}, "
+            f"clip {clip[step]:.3g} (max / clip = {e.max() / clip[step]:.2f})"
+        )
     print(
         f"fp32 rollout, bf16 update in another layout: |log ratio| per dimension mean {start.mean():.2e}, "
         f"max {start.max():.2e} (the first epoch's ratios are 1 within {start.max().exp() - 1:.1e})"
