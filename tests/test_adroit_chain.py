@@ -81,17 +81,20 @@ def test_collect_train_eval_on_adroit_point_clouds(tmp_path):
     res = run_cli(
         [
             "lerobot-sodp-finetune", f"--policy.path={model}", "--env.type=adroit", "--env.task=door",
-            "--env.episode_length=12", "--finetune.n_envs=2", "--finetune.total_env_steps=24",
+            "--env.episode_length=12", "--finetune.n_envs=2", "--finetune.total_env_steps=48",
             "--finetune.n_init_episodes=2", "--finetune.max_init_episodes=2",
             "--finetune.critic_warmup_iterations=0", "--finetune.minibatch_size=8",
-            "--finetune.n_eval_episodes=2", "--finetune.torch_threads=1", "--policy.device=cpu",
+            "--finetune.n_eval_episodes=2", "--finetune.final_eval_episodes=2", "--finetune.torch_threads=1",
+            "--policy.device=cpu",
             f"--output_dir={tmp_path / 'FT'}",
         ]
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(tmp_path / "FT" / "metrics.csv")
     assert [r["phase"] for r in rows] == ["pretrained", "seed", "train"]
-    assert int(rows[-1]["env_steps"]) == 24 and rows[-1]["loss_ppo"] != ""
+    # 24 env steps of seeding, then one fine-tune iteration: the budget counts both
+    assert int(rows[-1]["env_steps"]) == 48 and int(rows[-1]["seed_env_steps"]) == 24
+    assert rows[-1]["loss_ppo"] != ""
     tuned = tmp_path / "FT" / "checkpoints" / "last" / "pretrained_model"
     info = _eval(tuned, tmp_path / "E2", ["--env.episode_length=12"])
     assert info["per_group"]["door"]["n_episodes"] == 1

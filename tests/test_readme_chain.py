@@ -22,6 +22,8 @@ TINY = {
     "--eval.n_episodes": "1",
     "--eval.batch_size": "1",
     "--finetune.total_env_steps": "1000",
+    "--finetune.n_eval_episodes": "1",
+    "--finetune.final_eval_episodes": "1",
 }
 
 
@@ -54,6 +56,8 @@ def test_readme_shows_every_budget_flag_it_needs():
         assert args[0] in {p.name for p in VENV_BIN.iterdir()}, f"not an installed command: {command}"
         if args[0] == "lerobot-eval":
             assert any(a.startswith("--eval.n_episodes=") for a in args), command
+        if args[0] == "lerobot-sodp-finetune":  # its evaluations are a budget too
+            assert any(a.startswith("--finetune.final_eval_episodes=") for a in args), command
         if args[0] == "lerobot-sodp-train":
             assert any(a.startswith("--steps=") for a in args), command
             assert any(a.startswith("--output_dir=") for a in args), command

@@ -378,8 +378,9 @@ def _multitask(data: dict, p: SimpleNamespace) -> list[str]:
     lines += [f"- {data['verdict']['text']}", ""]
     seeding = data.get("seed_env_steps")
     if seeding and seeding["one"] and seeding["copies"]:
+        budget = "inside" if getattr(p, "seeding_in_budget", False) else "not in"
         lines += [
-            "Target-buffer seeding (rollouts of the pre-trained planner before fine-tuning, not in the "
+            f"Target-buffer seeding (rollouts of the pre-trained planner before fine-tuning, {budget} the "
             "budget; it goes on while a task's buffer is empty, up to `max_init_episodes` per task): "
             f"{np.mean(seeding['one']):,.0f} env steps per multi-task run, {np.mean(seeding['copies']):,.0f} "
             f"per copy ({n * np.mean(seeding['copies']):,.0f} for {n} copies).",
