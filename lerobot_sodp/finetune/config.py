@@ -41,7 +41,6 @@ class PretrainDatasetConfig:
 @dataclass
 class FinetuneConfig:
     # ---- Rollouts
-
     # Parallel training envs per process (gymnasium vector env; each env runs whole action chunks). With
     # several tasks env i runs the (i mod n_tasks)-th task, so n_envs must be >= the number of tasks.
     n_envs: int = 8
@@ -70,7 +69,6 @@ class FinetuneConfig:
     running_reward_scale: bool = True
 
     # ---- Denoising chain
-
     # DDIM steps of the chain that is sampled and fine-tuned (the checkpoint then runs this many at inference
     # too); fewer than pre-training used costs proportionally less in the rollout and the update (DPPO
     # fine-tunes 5). None = the planner's own num_inference_steps.
@@ -87,7 +85,6 @@ class FinetuneConfig:
     logprob_min: float | None = -5.0
 
     # ---- Objective
-
     # `ppo`: clipped surrogate over the denoising chain + regulariser; `bc_only`: the regulariser alone.
     objective: str = "ppo"
     # `gae`: GAE over chunks with a state critic (DPPO); `whiten`: the per-batch whitened chunk reward alone
@@ -141,7 +138,6 @@ class FinetuneConfig:
     target_kl: float | None = 0.01
 
     # ---- Regulariser (SODP's contribution is `bc`)
-
     # `bc`: L_pre on the target buffer; `none`; `kl`: per-step Gaussian KL to the frozen pre-trained model;
     # `pretrain`: L_pre on the pre-training dataset.
     reg: str = "bc"
@@ -170,7 +166,6 @@ class FinetuneConfig:
     pretrain_dataset: PretrainDatasetConfig = field(default_factory=PretrainDatasetConfig)
 
     # ---- Evaluation, checkpoints, logging
-
     # Evaluate with deterministic DDIM every this many iterations (0 = only at the end; -1 = never).
     eval_freq: int = 10
     # Evaluation episodes per task (on separate envs, fixed seeds) of the evaluations during the run.
