@@ -20,11 +20,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def rollout_pairs(policy_path: str, task: str, n_envs: int, precision: str, out: Path):
+def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: Path):
     """A fine-tuner at `precision`, one rollout, and every pair of it: (trainer, pairs)."""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+    from lerobot_sodp.finetune.chain import rollout_pairs
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
     from lerobot_sodp.finetune.trainer import Finetuner
 
@@ -42,14 +43,8 @@ def rollout_pairs(policy_path: str, task: str, n_envs: int, precision: str, out:
         trainer.rollout()
     finally:
         trainer.close()
-    st = trainer.storage
-    obs = {k: v.flatten(0, 1) for k, v in st.obs.items()}
-    chains, old = st.chains.flatten(0, 1), st.log_probs.flatten(0, 1)
-    n, n_ft = old.shape
-    chunk, k = torch.arange(n).repeat_interleave(n_ft), torch.arange(n_ft).repeat(n)
-    index = torch.tensor(trainer.chain.ft_indices)[k]
-    pairs = ({key: v[chunk] for key, v in obs.items()}, chains[chunk, index], chains[chunk, index + 1], k)
-    return trainer, pairs, old[chunk, k]
+    p = rollout_pairs(trainer.storage, trainer.chain.ft_indices)
+    return trainer, (p["obs"], p["x_t"], p["x_next"], p["step"]), p["old_log_probs"]
 
 
 def main() -> None:
@@ -60,8 +55,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        fp32, pairs, old = rollout_pairs(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
-        bf16, _, _ = rollout_pairs(args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b")
+        fp32, pairs, old = one_rollout(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
+        bf16, _, _ = one_rollout(args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b")
     scale, clip = fp32.log_prob_scale, fp32.clip_eps
     with torch.no_grad():
         err = (bf16.chain.pair_log_probs(*pairs) - fp32.chain.pair_log_probs(*pairs)).abs() * scale

@@ -10,6 +10,7 @@ from test_finetune_trainer import build_pretrained_checkpoint, make_cfg
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.finetune import objectives as obj
+from lerobot_sodp.finetune.chain import rollout_pairs
 from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir
 from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.finetune.precision import has_native_bf16, resolve_precision
@@ -27,15 +28,12 @@ def pretrained(tmp_path_factory):
 
 
 def _all_pairs(trainer: Finetuner):
-    """Every (chunk, fine-tuned step) pair of the last rollout, as the update flattens them."""
+    """The last rollout per chunk (obs, chains, old log-probs) and as every (chunk, fine-tuned step) pair."""
     st = trainer.storage
     obs = {k: v.flatten(0, 1) for k, v in st.obs.items()}
-    chains, old = st.chains.flatten(0, 1), st.log_probs.flatten(0, 1)
-    n, n_ft = old.shape
-    chunk, k = torch.arange(n).repeat_interleave(n_ft), torch.arange(n_ft).repeat(n)
-    index = torch.tensor(trainer.chain.ft_indices)[k]
-    pair_obs = {key: v[chunk] for key, v in obs.items()}
-    return obs, chains, old, chunk, k, pair_obs, chains[chunk, index], chains[chunk, index + 1]
+    p = rollout_pairs(st, trainer.chain.ft_indices)
+    old = st.log_probs.flatten(0, 1)
+    return obs, st.chains.flatten(0, 1), old, p["chunk"], p["step"], p["obs"], p["x_t"], p["x_next"]
 
 
 def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretrained, tmp_path):
