@@ -16,8 +16,8 @@ from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.finetune.precision import has_native_bf16, resolve_precision
 from lerobot_sodp.finetune.trainer import Finetuner
 
-# bf16 against fp32 on the same pairs: the per-dimension log-ratio error (eval/README.md, "Fine-tune
-# precision"), far inside the default clip range.
+# bf16 against fp32 on the same pairs: bounds on the per-dimension log-ratio error, above what the real
+# planner measured (eval/README.md, "Fine-tune precision", where it is set against each step's clip range).
 BF16_LOG_RATIO_MAX = 0.02
 BF16_LOG_RATIO_MEAN = 0.003
 
@@ -129,7 +129,7 @@ def test_bf16_log_ratios_stay_within_the_measured_error_of_fp32(pretrained, tmp_
         lp16 = bf16.chain.pair_log_probs(pair_obs, x_t, x_next, k)
     err = (lp16 - lp32).abs() * fp32.log_prob_scale
     assert 0 < err.max() <= BF16_LOG_RATIO_MAX and err.mean() <= BF16_LOG_RATIO_MEAN
-    assert err.max() < fp32.clip_eps.min() / 2  # small against the clip
+    assert err.max() < fp32.clip_eps.min() / 2  # small against the one clip range (0.05) of these toy runs
     # the fp32 rollout's old log-probs against a bf16 update in another minibatch layout: the first epoch's
     # ratios start at 1 within the same error
     perm = torch.randperm(len(k))[:37]
