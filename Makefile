@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: demo test lint venv sysdeps clean-venv
+.PHONY: demo test test-readme lint venv sysdeps clean-venv
 
 venv: $(STAMP)
 
@@ -58,6 +58,10 @@ demo: $(STAMP) sysdeps
 
 test: $(STAMP) sysdeps
 	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q
+
+# Every command of the README, verbatim and in order, at tiny budgets (a slow test: several minutes).
+test-readme: $(STAMP) sysdeps
+	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q -m slow tests/test_readme_chain.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
