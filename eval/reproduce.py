@@ -15,10 +15,14 @@ One command, six stages, each a subprocess of a real CLI:
    hold, plus `results.json` (everything the report shows) and each run's `metrics.csv` under `metrics/`.
 
 Steps run as their inputs are ready, at most the preset's `parallel` cores at once (one per fine-tune, SAC or
-evaluation run; lerobot-sodp-train takes `train_slots`). Each step's folder `work/steps/<name>/` gets
-`done.json` last; a rerun skips finished steps and redoes unfinished ones, so an interrupted run continues
-where it stopped. Work files (buffers, datasets, checkpoints, logs) go to `eval/results/<preset>/work/`,
-git-ignored. Presets and their budgets: `eval/reproduce_lib/presets.py`.
+evaluation run; lerobot-sodp-train takes `train_slots`), as local subprocesses or, with `--executor=ray`, as
+tasks on a Ray cluster. Each step's folder `work/steps/<name>/` gets `done.json` last; a rerun skips finished
+steps and redoes unfinished ones, so an interrupted run continues where it stopped. Work files (buffers,
+datasets, checkpoints, logs) go to `eval/results/<preset>/work/`, git-ignored. Every finished step is also
+recorded in the ledger `eval/results/<preset>/steps/<name>/` (its compact outputs, and the multi-task planner
+and its data): with `--commit` each entry is committed as it lands, so a fresh clone continues the run from
+the repository alone (`eval/reproduce_lib/ledger.py`). Presets and their budgets:
+`eval/reproduce_lib/presets.py`.
 """
 
 from __future__ import annotations
@@ -33,11 +37,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from reproduce_lib.executors import make_executor  # noqa: E402
+from reproduce_lib.ledger import Ledger  # noqa: E402
 from reproduce_lib.plan import TABLES, Plan, build_plan  # noqa: E402
 from reproduce_lib.presets import CORE_VARIANTS, PRESETS, Preset  # noqa: E402
 from reproduce_lib.report import rewrite_report, write_report  # noqa: E402
 from reproduce_lib.results import RESULTS, read_results  # noqa: E402
-from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
+from reproduce_lib.steps import Step, read_done, restore_finished, run_steps, step_dir  # noqa: E402
 from reproduce_lib.verdicts import Verdict, compare, ordering_verdicts  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -117,6 +123,22 @@ def main(argv: list[str] | None = None) -> int:
         "pre-trained planner's evaluations and what they need; the report shows the other rows as '-'",
     )
     ap.add_argument(
+        "--commit",
+        action="store_true",
+        help="git-commit each step's ledger entry (eval/results/<preset>/steps/<name>/) as soon as it lands",
+    )
+    ap.add_argument(
+        "--executor",
+        default="local",
+        choices=("local", "ray"),
+        help="local subprocesses, or Ray tasks with each step's cores and GPUs (pip install -e '.[ray]')",
+    )
+    ap.add_argument(
+        "--ray_address",
+        help="ray.init(address=...): 'auto' or host:port of a running cluster (default: a local Ray instance "
+        "of --parallel cores)",
+    )
+    ap.add_argument(
         "--report_only",
         action="store_true",
         help="rewrite the report from the finished steps (from results.json when the work folder has none)",
@@ -128,16 +150,19 @@ def main(argv: list[str] | None = None) -> int:
     work = results / "work"
     plan = build_plan(preset, tables, work)
     steps = core_steps(plan) if args.core_only else list(plan.steps.values())
+    ledger = Ledger(results / "steps", commit=args.commit)
     slots = args.parallel or preset.parallel
     print(f"preset {preset.name}: {len(steps)} steps, tables {','.join(tables)}, {slots} cores, work {work}")
     if args.dry_run:
-        status = run_steps(steps, work, slots, dry_run=True)
+        status = run_steps(steps, work, slots, dry_run=True, ledger=ledger)
         todo = sum(1 for s in status.values() if s == "dry_run")
         print(f"{todo} of {len(steps)} steps would run ({len(steps) - todo} cached)")
         return 0
     start = time.time()
     last_run = work / "last_run.json"  # the wall time of the last full invocation, for --report_only
     saved = results / RESULTS
+    if args.report_only:
+        restore_finished(steps, work, ledger)
     if args.report_only and saved.exists() and not any(read_done(work, s.name) for s in steps):
         # the work folder is git-ignored (a fresh clone has none): results.json holds the whole report
         try:
@@ -154,7 +179,13 @@ def main(argv: list[str] | None = None) -> int:
     else:
         os.environ.setdefault("MUJOCO_GL", "egl")
         lock = hold_work_lock(work)  # noqa: F841 (held until the process exits)
-        status = run_steps(steps, work, slots, cwd=REPO_ROOT)
+        executor = make_executor(args.executor, args.ray_address, slots)
+        if args.executor == "ray" and not args.parallel:
+            slots = executor.cluster_cpus()
+        try:
+            status = run_steps(steps, work, slots, cwd=REPO_ROOT, ledger=ledger, executor=executor)
+        finally:
+            executor.close()
         elapsed = time.time() - start
         last_run.write_text(json.dumps({"elapsed_s": round(elapsed, 1), "tables": list(tables)}) + "\n")
     return _finish(write_report(plan, results, status, elapsed), status, start)

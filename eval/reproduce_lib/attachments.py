@@ -40,11 +40,12 @@ def plot_curves(results: dict, out_dir: Path) -> list[Path]:
                 ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
         sac = main["sac"].get(task)
         if sac:
-            ax.plot([p.ft_env_steps], [np.mean(sac)], "k*", markersize=12, label="SAC from scratch (final)")
+            sac_at = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
+            ax.plot([sac_at], [np.mean(sac)], "k*", markersize=12, label="SAC from scratch (final)")
         single = main["pretrained_single"].get(task)
         if single:
             ax.plot([0], single, "s", color="gray", label="pre-trained single-task")
-        ax.set_xlabel("fine-tune environment steps (target-buffer seeding not counted)")
+        ax.set_xlabel("fine-tune environment steps (target-buffer seeding included)")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(-2, 102)
         ax.grid(alpha=0.3)

@@ -16,6 +16,12 @@ from pathlib import Path
 from reproduce_lib.presets import CORE_VARIANTS, EPISODE_LENGTH, VARIANTS, Preset
 from reproduce_lib.steps import Step, step_dir
 
+# What the ledger keeps of each kind of step, relative to its folder (ledger.py), and what dependents read.
+CKPT = "out/checkpoints/last/pretrained_model"
+EVAL_SUMMARY = "out/eval_summary.json"
+BUFFER_STATS = "out/buffer_stats.json"
+FINETUNE_KEEP = ("out/metrics.csv", "out/learning_curve.png")
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 TABLES = ("main", "transfer", "forgetting", "quality", "lambda", "adroit", "multitask")
@@ -96,9 +102,12 @@ class Plan:
             f"--output_dir={self.out(name)}",
             "--progress=false",
         ]
+        meta = {"kind": "sac", "task": task, "steps": steps, "seed": seed}
+        outputs = (f"out/{task}.npz", f"out/{task}_sac.zip")
         return self.add(
-            Step(name, cmd, env=self.env(), meta={"kind": "sac", "task": task, "steps": steps, "seed": seed})
-        )
+            Step(name, cmd, env=self.env(), meta=meta, keep=(BUFFER_STATS,), provides=outputs,
+                 summarize=lambda folder, task=task: write_buffer_stats(folder / "out" / f"{task}.npz"))
+        )  # fmt: skip
 
     def sac_buffer(self, task: str) -> Path:
         return self.out(f"sac_{task}_n{self.preset.sac_steps}_seed{self.preset.collect_seed}") / f"{task}.npz"
@@ -128,7 +137,12 @@ class Plan:
             "--progress=false",
         ]
         meta = {"kind": "data", "tasks": tasks, "select": select}
-        self.add(Step(name, cmd, deps=sacs, env=self.env(), prepare=link_inputs, meta=meta))
+        # the multi-task pre-training set is small enough to commit; the others are rebuilt when needed
+        keep = ("out",) if len(tasks) > 1 and select == MAIN_SELECT else ()
+        self.add(
+            Step(name, cmd, deps=sacs, env=self.env(), prepare=link_inputs, meta=meta, keep=keep,
+                 provides=("out/meta/info.json",))
+        )  # fmt: skip
         return name, self.out(name), repo_id
 
     # ---- (3) pre-training
@@ -169,7 +183,12 @@ class Plan:
             *p.extra_train_args,
         ]
         meta = {"kind": "pretrain", "label": label, "steps": steps}
-        self.add(Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta))
+        # the multi-task planner is what every main-table step starts from: committed with the ledger
+        keep = (CKPT,) if label == "multi" else (f"{CKPT}/config.json",)
+        self.add(
+            Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta, keep=keep,
+                 provides=(f"{CKPT}/model.safetensors",), gpus=1.0 if p.device.startswith("cuda") else 0.0)
+        )  # fmt: skip
         ckpt = self.out(name) / "checkpoints" / "last" / "pretrained_model"
         planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps, env_type)
         self.planners[label] = planner
@@ -193,7 +212,7 @@ class Plan:
             "--progress=false",
         ]
         meta = {"kind": "collect_adroit", "task": task, "steps": p.adroit_sac_steps, "seed": p.collect_seed}
-        self.add(Step(sac, cmd, env=self.env(), meta=meta))
+        self.add(Step(sac, cmd, env=self.env(), meta=meta, provides=(f"out/{task}.zarr",)))
         data = f"data_{label}_{_sel(ADROIT_SELECT)}"
         repo_id = f"local/{label}"
         cmd = [
@@ -207,7 +226,7 @@ class Plan:
             "--progress=false",
         ]
         meta = {"kind": "data", "tasks": (task,), "select": ADROIT_SELECT}
-        self.add(Step(data, cmd, deps=(sac,), env=self.env(), meta=meta))
+        self.add(Step(data, cmd, deps=(sac,), env=self.env(), meta=meta, provides=("out/meta/info.json",)))
         return self._pretrain(
             label, (data, self.out(data), repo_id), (task,), ADROIT_SELECT, p.adroit_pretrain_steps,
             ADROIT_CONFIG, "adroit",
@@ -265,7 +284,7 @@ class Plan:
             "seed": seed,
             "env_type": planner.env_type,
         }
-        return self.add(Step(name, cmd, deps=deps, env=self.env(), meta=meta))
+        return self.add(Step(name, cmd, deps=deps, env=self.env(), meta=meta, **self._finetune_outputs()))
 
     def finetune_multi(self, planner: Planner, tasks: tuple[str, ...], seed: int) -> str:
         """One SODP (`reg=bc`) run over all `tasks` at once, with the env-step budget of len(tasks) per-task
@@ -295,7 +314,13 @@ class Plan:
             *p.extra_finetune_args,
         ]
         meta = {"kind": "finetune_multi", "tasks": tasks, "planner": planner.label, "seed": seed}
-        return self.add(Step(name, cmd, deps=(planner.step,), env=self.env(), meta=meta))
+        outputs = self._finetune_outputs()
+        return self.add(Step(name, cmd, deps=(planner.step,), env=self.env(), meta=meta, **outputs))
+
+    def _finetune_outputs(self) -> dict:
+        """The ledger keeps a fine-tune's metrics and curve, not the checkpoint its evaluations read."""
+        gpus = 0.25 if self.preset.device.startswith("cuda") else 0.0  # four runs share one GPU
+        return {"keep": FINETUNE_KEEP, "provides": (f"{CKPT}/model.safetensors",), "gpus": gpus}
 
     def ft_ckpt(self, name: str) -> Path:
         return self.out(name) / "checkpoints" / "last" / "pretrained_model"
@@ -330,7 +355,9 @@ class Plan:
             f"--output_dir={self.out(name)}",
         ]
         meta = {"kind": "eval", "model": model_step, "tasks": tasks, "ddim_steps": ddim_steps}
-        return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta))
+        gpus = 0.25 if p.device.startswith("cuda") else 0.0
+        return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta, gpus=gpus,
+                             keep=(EVAL_SUMMARY,), summarize=write_eval_summary))  # fmt: skip
 
     def evaluate_sac(self, sac_step: str, task: str) -> str:
         p = self.preset
@@ -345,7 +372,8 @@ class Plan:
             f"--output={self.out(name) / 'eval_info.json'}",
         ]
         meta = {"kind": "eval", "model": sac_step, "tasks": (task,)}
-        return self.add(Step(name, cmd, deps=(sac_step,), env=self.env(), meta=meta))
+        return self.add(Step(name, cmd, deps=(sac_step,), env=self.env(), meta=meta, keep=(EVAL_SUMMARY,),
+                             summarize=write_eval_summary))  # fmt: skip
 
     def success(self, model_step: str, task: str, ddim_steps: int | None = None) -> float | None:
         """pc_success of `model_step` on `task` from the first finished evaluation that covers it (at its own
@@ -355,19 +383,50 @@ class Plan:
                 continue
             if task not in s.meta["tasks"]:
                 continue
-            info = self.out(s.name) / "eval_info.json"
-            if (step_dir(self.work, s.name) / "done.json").exists() and info.exists():
+            info = eval_info_path(step_dir(self.work, s.name))
+            if (step_dir(self.work, s.name) / "done.json").exists() and info is not None:
                 group = json.loads(info.read_text())["per_group"].get(task)
                 if group is not None:
                     return float(group["pc_success"])
         return None
 
 
+def eval_info_path(folder: Path) -> Path | None:
+    """lerobot-eval's eval_info.json, or its summary when the step was restored from the ledger."""
+    for rel in ("out/eval_info.json", EVAL_SUMMARY):
+        if (folder / rel).exists():
+            return folder / rel
+    return None
+
+
+def _drop_videos(value):
+    if isinstance(value, dict):
+        return {k: _drop_videos(v) for k, v in value.items() if "video" not in k}
+    if isinstance(value, list):
+        return [_drop_videos(v) for v in value]
+    return value
+
+
+def write_eval_summary(folder: Path) -> None:
+    """eval_info.json without its video paths (they point into the work folder): what the ledger keeps."""
+    info = json.loads((folder / "out" / "eval_info.json").read_text())
+    (folder / EVAL_SUMMARY).write_text(json.dumps(_drop_videos(info), indent=1) + "\n")
+
+
+def write_buffer_stats(buffer: Path) -> None:
+    """Episodes, transitions and success share of a SAC buffer and its halves, for the report's data table
+    once the buffer itself (not committed) is gone."""
+    from reproduce_lib.results import buffer_stats  # results imports this module
+
+    stats = {sel: buffer_stats(buffer, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
+    (buffer.parent / "buffer_stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+
+
 def _add_sac_baselines(plan: Plan) -> None:
-    """SAC from scratch with the fine-tune budget (seed == collect_seed and the same budget: the data run)."""
+    """SAC from scratch with the baseline budget (seed == collect_seed and the same budget: the data run)."""
     for seed in plan.preset.baseline_seeds:
         for task in plan.preset.finetune_tasks:
-            plan.evaluate_sac(plan.sac(task, plan.preset.ft_env_steps, seed), task)
+            plan.evaluate_sac(plan.sac(task, plan.preset.baseline_sac_steps, seed), task)
 
 
 def heldout_tasks(preset: Preset) -> tuple[str, ...]:
@@ -387,6 +446,9 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
     # (1)+(2) data: the multi-task halves, single-task first halves (quality sets when asked)
     for t in all_tasks:
         plan.sac(t, p.sac_steps, p.collect_seed)
+    if p.baseline_sac_steps == p.sac_steps:
+        # the data runs are SAC's row: evaluated while their models are here (the ledger does not keep them)
+        _add_sac_baselines(plan)
     plan.dataset(all_tasks, MAIN_SELECT)
     plan.dataset(all_tasks, NEAR_OPTIMAL)
     for t in p.finetune_tasks if p.single_task_planners else ():
@@ -461,7 +523,7 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
         plan.evaluate(s.name, plan.ft_ckpt(s.name), (task,), task, env_type=s.meta["env_type"])
     if "multitask" in tables:
         held_out = heldout_tasks(p)
-        for seed in p.seeds:
+        for seed in p.seeds if p.multitask_seeds is None else p.multitask_seeds:
             run = plan.finetune_multi(multi, tuple(p.finetune_tasks), seed)
             plan.evaluate(run, plan.ft_ckpt(run), tuple(p.finetune_tasks), "ft")
             if held_out:
@@ -470,8 +532,20 @@ def build_plan(preset: Preset, tables: tuple[str, ...], work: Path) -> Plan:
             if held_out and s.meta["task"] in p.finetune_tasks:
                 plan.evaluate(s.name, plan.ft_ckpt(s.name), held_out, "heldout")
     if "forgetting" in tables:
+        # after the main table; a clone that reaches these without the (uncommitted) fine-tuned checkpoints
+        # runs those fine-tunes again for them
         for name in main_runs:
-            others = tuple(t for t in all_tasks if t != plan.steps[name].meta["task"])
-            if others:
-                plan.evaluate(name, plan.ft_ckpt(name), others, "others")
+            _add_forgetting_eval(plan, name)
     return plan
+
+
+def _add_forgetting_eval(plan: Plan, run: str) -> None:
+    """The `forgetting` table's evaluation of a main-table run on every other pre-training task."""
+    p, meta = plan.preset, plan.steps[run].meta
+    if p.forgetting_tasks is not None and meta["task"] not in p.forgetting_tasks:
+        return
+    if p.forgetting_variants is not None and meta["variant"] not in p.forgetting_variants:
+        return
+    others = tuple(t for t in p.pretrain_tasks if t != meta["task"])
+    if others:
+        plan.evaluate(run, plan.ft_ckpt(run), others, "others")

@@ -48,6 +48,9 @@ class Preset:
     seeds: tuple[int, ...] = (0, 1)
     # Seeds of the SAC-from-scratch baseline only (None = seeds).
     sac_baseline_seeds: tuple[int, ...] | None = None
+    # SAC-from-scratch env steps (None = the fine-tune budget, ft_env_steps); sac_steps makes the data runs
+    # themselves, evaluated at the end of their budget, the SAC row.
+    sac_baseline_steps: int | None = None
     # Seeds of the other fine-tunes (kl, pretrain, SODP from the single-task planners); None = seeds.
     ablation_seeds: tuple[int, ...] | None = None
     # Fine-tune variants of the main table (keys of VARIANTS).
@@ -88,6 +91,12 @@ class Preset:
     # How many one-core steps run at once; a lerobot-train step takes train_slots of them.
     parallel: int = 2
     train_slots: int = 2
+    # Seeds of the multi-task fine-tuner (the `multitask` table; None = seeds).
+    multitask_seeds: tuple[int, ...] | None = None
+    # Fine-tune tasks whose SODP runs the `forgetting` table evaluates on every other task (None = all).
+    forgetting_tasks: tuple[str, ...] | None = None
+    # Variants whose runs the `forgetting` table evaluates (None = all of the main table's).
+    forgetting_variants: tuple[str, ...] | None = None
     # Extra tables: data-quality selections (beside first:0.5 and last:0.5), lambda values, unseen tasks.
     quality_selections: tuple[str, ...] = ("first:0.1", "first:0.2")
     lambdas: tuple[float, ...] = (0.1, 0.5, 1.0, 3.0)
@@ -110,6 +119,9 @@ class Preset:
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
             raise ValueError(f"preset {self.name}: unknown variants {unknown}; known: {sorted(VARIANTS)}")
+        strays = [t for t in self.forgetting_tasks or () if t not in self.finetune_tasks]
+        if strays:
+            raise ValueError(f"preset {self.name}: forgetting tasks {strays} are not in finetune_tasks")
         if self.single_task_finetune and not self.single_task_planners:
             raise ValueError(f"preset {self.name}: single_task_finetune needs single_task_planners")
         seen = [t for t in self.transfer_tasks if t in self.pretrain_tasks]
@@ -129,6 +141,11 @@ class Preset:
         iteration counts a few steps fewer than n_envs * 500 when episodes end mid-chunk on success; with the
         plain budget one extra iteration would run."""
         return self.ft_env_steps - self.n_envs * EPISODE_LENGTH // 8
+
+    @property
+    def baseline_sac_steps(self) -> int:
+        """Env steps of each SAC-from-scratch run."""
+        return self.ft_env_steps if self.sac_baseline_steps is None else self.sac_baseline_steps
 
     @property
     def baseline_seeds(self) -> tuple[int, ...]:
@@ -239,6 +256,37 @@ class CpuMultitask(Preset):
 
 
 @dataclass(frozen=True)
+class CpuMt10(Preset):
+    """The paper's headline table on MT10 at about 6 hours of 2-core compute: SODP, PPO alone and BC-only on
+    all 10 tasks, 2 seeds, 100k env steps each, from one planner pre-trained on the first half of 40k-step
+    SAC buffers (no task id, no reward); the SAC data runs themselves, evaluated at the end of their 40k
+    steps, are the single-task SAC row; one planner fine-tuned on all 10 at once at the same total budget
+    (`multitask`); forgetting on 3 tasks (`forgetting`). Run it with
+    `--tables=main,multitask,forgetting --ledger`: every finished step is committed under
+    `eval/results/cpu-mt10/steps/`, so any clone continues it. Its cost is in eval/README.md."""
+
+    name: str = "cpu-mt10"
+    pretrain_tasks: tuple[str, ...] = MT10
+    finetune_tasks: tuple[str, ...] = MT10
+    sac_steps: int = 40_000
+    sac_baseline_steps: int | None = 40_000
+    sac_baseline_seeds: tuple[int, ...] | None = (0,)
+    pretrain_steps: int = 20_000
+    single_task_steps: int = 0
+    ft_iterations: int = 25
+    seeds: tuple[int, ...] = (0, 1)
+    variants: tuple[str, ...] = CORE_VARIANTS
+    single_task_planners: bool = False
+    single_task_finetune: bool = False
+    multitask_seeds: tuple[int, ...] | None = (0,)
+    forgetting_tasks: tuple[str, ...] | None = ("reach-v3", "drawer-close-v3", "window-open-v3")
+    forgetting_variants: tuple[str, ...] | None = ("bc",)
+    ft_eval_freq: int = 5
+    eval_episodes: int = 50
+    transfer_tasks: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Gpu(Preset):
     """Documented larger preset for one GPU and >= 16 CPU cores (not run on the CPU dev machine).
 
@@ -275,4 +323,4 @@ class Gpu(Preset):
     adroit_ft_env_steps: int = 100_000
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), Gpu())}
+PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), CpuMt10(), Gpu())}

@@ -66,6 +66,7 @@ def figure_tasks(results: dict) -> list[str]:
 # ---------------------------------------------------------------- sections
 def _header(r: dict, p: SimpleNamespace) -> list[str]:
     seeds_txt = ", ".join(map(str, p.seeds))
+    sac_budget = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
     lines = [
         f"# SODP reproduction: `{p.name}` preset",
         "",
@@ -93,11 +94,16 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"- Fine-tuning: `lerobot-sodp-finetune`, {p.ft_iterations} iterations x {p.n_envs} envs x 500 = "
         f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; "
         + (
-            f"SAC from scratch gets the same {p.ft_env_steps:,} env steps, seeds "
-            f"{', '.join(map(str, p.baseline_seeds))}"
+            (
+                f"SAC from scratch gets the same {sac_budget:,} env steps, seeds "
+                if sac_budget == p.ft_env_steps
+                else f"SAC from scratch gets {sac_budget:,} env steps (the fine-tune starts from a planner "
+                f"pre-trained on the first half of such runs), seeds "
+            )
+            + f"{', '.join(map(str, p.baseline_seeds))}"
             + (
                 f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
-                if p.ft_env_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
+                if sac_budget == p.sac_steps and p.collect_seed in p.baseline_seeds
                 else "."
             )
             if p.baseline_seeds
@@ -120,6 +126,15 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"- Success: `lerobot-eval` (deterministic DDIM), {p.eval_episodes} episodes per checkpoint and "
         f"task, seeds from {p.eval_seed}; SAC: its mean action, same episode count and seeds. Cells: mean ± "
         "sample std over seeds, in %.",
+        *(
+            [
+                f"- Ledger: `{r['ledger']['path']}`, {r['ledger']['entries']} finished steps, "
+                f"{r['ledger']['mb']:.1f} MB committed (the multi-task planner and its pre-training data "
+                "included): a fresh clone continues this run from it."
+            ]
+            if r.get("ledger")
+            else []
+        ),
         "",
     ]
     failed = [n for n, s in r["status"].items() if s in ("failed", "skipped")]

@@ -16,6 +16,7 @@ import platform
 from pathlib import Path
 
 import numpy as np
+from reproduce_lib.ledger import size_bytes
 from reproduce_lib.plan import (
     ADROIT_CONFIG,
     ADROIT_SELECT,
@@ -149,7 +150,7 @@ def main_numbers(plan: Plan) -> dict[str, Numbers]:
         if runs.get(t):
             table["single_bc"][t] = runs[t]
     table["sac"] = {}
-    for s in plan.find(kind="sac", steps=p.ft_env_steps):
+    for s in plan.find(kind="sac", steps=p.baseline_sac_steps):
         if s.meta["task"] in p.finetune_tasks and s.meta["seed"] in p.baseline_seeds:
             v = plan.success(s.name, s.meta["task"])
             if v is not None:
@@ -199,6 +200,7 @@ def _settings(plan: Plan) -> dict:
     return {
         **dataclasses.asdict(p),
         "ft_env_steps": p.ft_env_steps,
+        "baseline_sac_steps": p.baseline_sac_steps,
         "baseline_seeds": list(p.baseline_seeds),
         "lambda_on": p.lambda_on,
         "main_select": MAIN_SELECT,
@@ -215,7 +217,11 @@ def _data(plan: Plan) -> dict[str, dict | None]:
     out: dict[str, dict | None] = {}
     for t in plan.preset.pretrain_tasks:
         buf = plan.sac_buffer(t)
-        stats = {sel: buffer_stats(buf, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
+        kept = buf.parent / "buffer_stats.json"  # written when the step finished; the buffer is not committed
+        if not buf.exists() and kept.exists():
+            stats = json.loads(kept.read_text())
+        else:
+            stats = {sel: buffer_stats(buf, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
         out[t] = None if stats["all"] is None else stats
     return out
 
@@ -234,9 +240,11 @@ def _costs(plan: Plan) -> dict:
         planners = tuple(f"single-{t}" for t in tasks)
         finetune.append({"method": "single_bc", **_ft_cost(plan, planners, variant="bc")})
     sac_walls = [
-        _wall(plan, s.name) for s in plan.find(kind="sac", steps=p.ft_env_steps) if s.meta["task"] in tasks
+        _wall(plan, s.name)
+        for s in plan.find(kind="sac", steps=p.baseline_sac_steps)
+        if s.meta["task"] in tasks
     ]
-    sac = {"env_steps": p.ft_env_steps, "wall_s": _mean([w for w in sac_walls if w])}
+    sac = {"env_steps": p.baseline_sac_steps, "wall_s": _mean([w for w in sac_walls if w])}
     return {"pretrain": pretrain, "finetune": finetune, "sac": sac}
 
 
@@ -484,7 +492,17 @@ def collect_results(plan: Plan, status: dict[str, str], elapsed_s: float) -> dic
         "work": _shown(plan.work),
         "status": status,
         "wall_s": {n: _wall(plan, n) for n in plan.steps},
+        "ledger": _ledger(plan),
     }
+
+
+def _ledger(plan: Plan) -> dict | None:
+    """Entries and size of the committed ledger beside the work folder (None: no ledger)."""
+    root = plan.work.parent / "steps"
+    if not root.is_dir():
+        return None
+    entries = sum(1 for s in plan.steps if (root / s / "done.json").exists())
+    return {"path": _shown(root), "entries": entries, "mb": size_bytes(root) / 1e6}
 
 
 def write_results(results: dict, results_dir: Path) -> Path:

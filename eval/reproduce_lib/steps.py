@@ -1,34 +1,42 @@
 """Cached, dependency-ordered subprocess steps with a small core budget.
 
 Each step owns one folder `<work>/steps/<name>/` holding `cmd.txt`, `log.txt`, the command's outputs (under
-`out/` by convention) and, written last, `done.json` with its command and wall time. A step whose `done.json`
-exists is skipped on a rerun, unless its command changed (a preset edited since) or one of its dependencies
-had to run again (its inputs changed); a folder without `done.json` is a crashed or interrupted attempt and is
-removed before the step runs again, so every CLI sees a fresh output folder (lerobot-train and the fine-tuner
-refuse existing ones).
+`out/` by convention) and, written last, `done.json` with its command, config hash and wall time. A step is
+finished when its work folder or the committed ledger (`ledger.py`) holds a `done.json` with the step's
+current config hash (its command and its dependencies' hashes): an edited preset makes that step and
+everything downstream of it stale. A finished step is skipped (restored from the ledger into the work folder
+when only the ledger has it); a folder without `done.json` is a crashed or interrupted attempt and is removed
+before the step runs again, so every CLI sees a fresh output folder (lerobot-train and the fine-tuner refuse
+existing ones). A finished step whose outputs a pending dependent reads (`provides`) are gone (a fresh clone
+has only the ledger) runs again first. Commands run through an executor (`executors.py`): local
+subprocesses or Ray tasks.
 """
 
 from __future__ import annotations
 
-import datetime
 import json
-import os
 import shlex
 import shutil
 import signal
-import subprocess
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from reproduce_lib.executors import LocalExecutor
+from reproduce_lib.ledger import Ledger, config_hash, done_record
+
 DONE = "done.json"
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass
 class Step:
-    """One CLI call. `slots` is how many cores it occupies; `prepare(folder)` runs just before the command."""
+    """One CLI call. `slots` is how many cores it occupies (`gpus`: how many GPUs, for Ray); `prepare(folder)`
+    runs just before the command and `summarize(folder)` just after it succeeds (it writes compact files for
+    the ledger). `keep`: paths under the step folder the ledger commits; `provides`: paths its dependents
+    read, whose absence makes a finished step run again when a dependent still has to run."""
 
     name: str
     cmd: list[str]
@@ -37,6 +45,10 @@ class Step:
     env: dict[str, str] = field(default_factory=dict)
     prepare: Callable[[Path], None] | None = None
     meta: dict = field(default_factory=dict)
+    gpus: float = 0.0
+    keep: tuple[str, ...] = ()
+    provides: tuple[str, ...] = ()
+    summarize: Callable[[Path], None] | None = None
 
 
 def step_dir(work: Path, name: str) -> Path:
@@ -46,26 +58,6 @@ def step_dir(work: Path, name: str) -> Path:
 def read_done(work: Path, name: str) -> dict | None:
     path = step_dir(work, name) / DONE
     return json.loads(path.read_text()) if path.exists() else None
-
-
-def is_cached(work: Path, step: Step, status: dict[str, str]) -> bool:
-    """Finished with the same command, and every dependency cached too (none re-ran in this invocation)."""
-    done = read_done(work, step.name)
-    return (
-        done is not None and done.get("cmd") == step.cmd and all(status.get(d) == "cached" for d in step.deps)
-    )
-
-
-def _write_done(folder: Path, step: Step, wall_s: float) -> None:
-    record = {
-        "name": step.name,
-        "cmd": step.cmd,
-        "wall_s": round(wall_s, 2),
-        "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-    }
-    tmp = folder / (DONE + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    os.replace(tmp, folder / DONE)
 
 
 def _fresh_folder(work: Path, name: str) -> Path:
@@ -107,6 +99,82 @@ def _in_dependency_order(steps: list[Step]) -> list[Step]:
     return ordered
 
 
+def step_hashes(steps: list[Step], work: Path) -> dict[str, str]:
+    """name -> config hash, with the work folder and the repository as placeholders in the commands."""
+    work = Path(work)
+    anchors = [(str(work.resolve()), "<work>"), (str(work), "<work>"), (str(REPO_ROOT), "<repo>")]
+    hashes: dict[str, str] = {}
+    for s in _in_dependency_order(steps):
+        hashes[s.name] = config_hash(s.cmd, [hashes[d] for d in s.deps], anchors)
+    return hashes
+
+
+def _finished_where(
+    work: Path, step: Step, digest: str, ledger: Ledger | None, cached: set[str]
+) -> str | None:
+    """'work' or 'ledger' when the step finished with this config hash there; None otherwise. A work
+    done.json without a hash (written before hashes existed) counts when its command matches and every
+    dependency is finished too."""
+    done = read_done(work, step.name)
+    if done is not None:
+        if done.get("hash") == digest:
+            return "work"
+        if "hash" not in done and done.get("cmd") == step.cmd and all(d in cached for d in step.deps):
+            return "work"
+    if ledger is not None and ledger.has(step.name, digest):
+        return "ledger"
+    return None
+
+
+def _has_outputs(root: Path, step: Step) -> bool:
+    return all((root / rel).exists() for rel in step.provides)
+
+
+def _plan_state(steps, work, ledger, hashes):
+    """(where each finished step is, the finished steps a pending dependent needs run again)."""
+    by_name = {s.name: s for s in steps}
+    where: dict[str, str] = {}
+    for s in _in_dependency_order(steps):
+        place = _finished_where(work, s, hashes[s.name], ledger, set(where))
+        if place:
+            where[s.name] = place
+
+    def outputs_there(name: str) -> bool:
+        step = by_name[name]
+        if where[name] == "work":
+            return _has_outputs(step_dir(work, name), step)
+        return _has_outputs(ledger.folder(name), step)
+
+    rebuild: set[str] = set()
+    todo = [s for s in steps if s.name not in where]
+    while todo:
+        for d in todo.pop().deps:
+            if d in where and d not in rebuild and not outputs_there(d):
+                rebuild.add(d)
+                todo.append(by_name[d])
+    return where, rebuild
+
+
+def _sync_ledger(steps, work, ledger, hashes, where, log) -> None:
+    """Restore the steps finished only in the ledger into the work folder; record into the ledger the steps
+    finished only in the work folder (a run started before the ledger, or without one)."""
+    if ledger is None:
+        return
+    for s in _in_dependency_order(steps):
+        place = where.get(s.name)
+        if place == "ledger":
+            ledger.restore(s.name, step_dir(work, s.name))
+            log(f"[restored] {s.name} from {ledger.folder(s.name)}")
+        elif place == "work" and not ledger.has(s.name, hashes[s.name]):
+            folder = step_dir(work, s.name)
+            done = {**read_done(work, s.name), "hash": hashes[s.name]}
+            if s.summarize is not None:
+                s.summarize(folder)
+            _write_json(folder / DONE, done)
+            ledger.record(s.name, folder, s.keep, done, _message(ledger, s.name, done))
+            log(f"[recorded] {s.name} into {ledger.folder(s.name)} (it had finished in the work folder)")
+
+
 def run_steps(
     steps: list[Step],
     work: Path,
@@ -116,12 +184,16 @@ def run_steps(
     cwd: Path | None = None,
     poll_s: float = 0.5,
     log: Callable[[str], None] = print,
+    ledger: Ledger | None = None,
+    executor=None,
 ) -> dict[str, str]:
     """Run `steps` (in list order as priority) as their dependencies finish, at most `slots` cores at once.
 
-    Returns name -> 'cached' | 'done' | 'failed' | 'skipped' (a dependency failed) | 'dry_run'. A ready
-    step that does not fit in the free cores blocks the steps after it (no back-filling), so a two-core
-    pre-training on the critical path is not starved by a stream of one-core steps.
+    Returns name -> 'cached' | 'done' | 'rebuilt' (finished before, run again for a dependent) | 'failed' |
+    'skipped' (a dependency failed) | 'dry_run'. A ready step that does not fit in the free cores blocks the
+    steps after it (no back-filling), so a two-core pre-training on the critical path is not starved by a
+    stream of one-core steps. With a `ledger`, every step that finishes (or was finished only in the work
+    folder) is recorded there, and steps finished only in the ledger are restored from it.
     """
     names = [s.name for s in steps]
     if len(set(names)) != len(names):
@@ -132,24 +204,31 @@ def run_steps(
         bad = [d for d in s.deps if d not in known]
         if bad:
             raise ValueError(f"step {s.name} depends on unknown steps {bad}")
+    work = Path(work)
+    hashes = step_hashes(steps, work)
+    where, rebuild = _plan_state(steps, work, ledger, hashes)
     status: dict[str, str] = {}
     if dry_run:
         for s in _in_dependency_order(steps):
-            cached = is_cached(work, s, status)
-            status[s.name] = "cached" if cached else "dry_run"
-            log(f"[{'cached' if cached else 'run'}] {s.name} (cores {s.slots})\n    {shlex.join(s.cmd)}")
+            state = "rebuild" if s.name in rebuild else "cached" if s.name in where else "run"
+            status[s.name] = "cached" if state == "cached" else "dry_run"
+            origin = f" (from the {where[s.name]})" if state == "cached" and ledger is not None else ""
+            log(f"[{state}] {s.name}{origin} (cores {s.slots})\n    {shlex.join(s.cmd)}")
         return status
 
+    _sync_ledger(steps, work, ledger, hashes, where, log)
+
+    executor = executor or LocalExecutor()
     pending = list(steps)
-    running: dict[str, tuple[subprocess.Popen, float, object, Step]] = {}
-    ok = ("cached", "done")
+    running: dict[str, tuple[object, float, Step]] = {}
+    ok = ("cached", "done", "rebuilt")
     previous_sigterm = None
     if threading.current_thread() is threading.main_thread():
         # SIGTERM (a job scheduler, `kill`) stops the running steps like Ctrl-C instead of orphaning them
         previous_sigterm = signal.signal(signal.SIGTERM, _interrupt)
     try:
         while pending or running:
-            free = slots - sum(min(r[3].slots, slots) for r in running.values())
+            free = slots - sum(min(r[2].slots, slots) for r in running.values())
             blocked = False  # a ready step did not fit: start nothing after it (still resolve cached ones)
             for s in list(pending):
                 if any(status.get(d) in ("failed", "skipped") for d in s.deps):
@@ -157,45 +236,52 @@ def run_steps(
                     pending.remove(s)
                     log(f"[skipped] {s.name}: a dependency failed")
                     continue
-                if not all(status.get(d) in ok for d in s.deps):
-                    continue
-                if is_cached(work, s, status):
+                if s.name in where and s.name not in rebuild:
                     status[s.name] = "cached"
                     pending.remove(s)
                     log(f"[cached] {s.name}")
+                    continue
+                if not all(status.get(d) in ok for d in s.deps):
                     continue
                 need = min(s.slots, slots)
                 if blocked or need > free:
                     blocked = True
                     continue
-                if read_done(work, s.name) is not None:
+                if s.name in rebuild:
+                    log(f"[rebuild] {s.name}: a step to run reads outputs of it the ledger does not keep")
+                elif read_done(work, s.name) is not None or (ledger and ledger.entry(s.name)):
                     log(f"[stale] {s.name}: its command or an input changed since it finished; redoing it")
                 folder = _fresh_folder(work, s.name)
                 (folder / "cmd.txt").write_text(shlex.join(s.cmd) + "\n")
                 if s.prepare is not None:
                     s.prepare(folder)
-                fh = open(folder / "log.txt", "w")  # noqa: SIM115 (closed when the process ends)
-                proc = subprocess.Popen(
-                    s.cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **s.env}, cwd=cwd
-                )
-                running[s.name] = (proc, time.monotonic(), fh, s)
+                handle = executor.start(s.cmd, s.env, cwd, folder / "log.txt", need, s.gpus)
+                running[s.name] = (handle, time.monotonic(), s)
                 pending.remove(s)
                 free -= need
                 log(f"[start] {s.name} (cores {need}; {len(pending)} waiting)")
             finished = False
-            for name, (proc, t0, fh, s) in list(running.items()):
-                code = proc.poll()
+            for name, (handle, t0, s) in list(running.items()):
+                code = executor.poll(handle)
                 if code is None:
                     continue
                 finished = True
-                fh.close()
                 del running[name]
                 wall = time.monotonic() - t0
                 folder = step_dir(work, name)
                 if code == 0:
-                    _write_done(folder, s, wall)
-                    status[name] = "done"
-                    log(f"[done] {name} in {wall / 60:.1f} min")
+                    if s.summarize is not None:
+                        s.summarize(folder)
+                    done = done_record(name, s.cmd, hashes[name], wall)
+                    _write_json(folder / DONE, done)
+                    if name in rebuild:
+                        status[name] = "rebuilt"
+                        log(f"[rebuilt] {name} in {wall / 60:.1f} min (its ledger entry is kept as it was)")
+                    else:
+                        status[name] = "done"
+                        if ledger is not None:
+                            ledger.record(name, folder, s.keep, done, _message(ledger, name, done))
+                        log(f"[done] {name} in {wall / 60:.1f} min")
                 else:
                     status[name] = "failed"
                     log(f"[FAILED] {name} (exit {code}) after {wall / 60:.1f} min; {folder / 'log.txt'}:")
@@ -209,15 +295,9 @@ def run_steps(
                     log(f"[skipped] {s.name}: dependencies not met")
                 pending.clear()
     except KeyboardInterrupt:
-        for name, (proc, *_) in running.items():
-            log(f"[interrupted] stopping {name} (pid {proc.pid})")
-            proc.terminate()
-        for proc, _, fh, _ in running.values():
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            fh.close()
+        for name, (handle, *_) in running.items():
+            log(f"[interrupted] stopping {name} ({executor.describe(handle)})")
+            executor.stop(handle)
         raise
     finally:
         if previous_sigterm is not None:
@@ -225,5 +305,22 @@ def run_steps(
     return status
 
 
+def _write_json(path: Path, record: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _message(ledger: Ledger, name: str, done: dict) -> str:
+    return f"reproduce {ledger.root.parent.name}: {name} finished ({done.get('wall_s', 0) / 60:.1f} min)"
+
+
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def restore_finished(steps: list[Step], work: Path, ledger: Ledger) -> None:
+    """Bring the ledger's finished steps into the work folder without running anything (--report_only)."""
+    hashes = step_hashes(steps, work)
+    where, _ = _plan_state(steps, work, ledger, hashes)
+    _sync_ledger(steps, work, ledger, hashes, where, log=lambda _: None)

@@ -1,0 +1,267 @@
+"""eval/reproduce.py's committed ledger and its executors: a run stopped after any step continues in a fresh
+clone of the repository without redoing a finished step, stale and half-written entries are redone, the
+report renders from the ledger alone, and `--executor=ray` runs a plan on a local Ray instance.
+
+The plans here are tiny `python -c` steps (and the smoke preset's plan with made-up outputs); no CLI runs.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_reproduce import _fabricate_outputs
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT / "eval"))
+
+from reproduce_lib.ledger import Ledger  # noqa: E402
+from reproduce_lib.steps import Step, restore_finished, run_steps, step_dir, step_hashes  # noqa: E402
+
+ORDER = ["a", "b", "c", "d"]
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True, text=True).stdout
+
+
+def _repo(path: Path) -> Path:
+    path.mkdir(parents=True)
+    _git(path, "init", "-q", "-b", "main")
+    _git(path, "config", "user.email", "ci@example.com")
+    _git(path, "config", "user.name", "ci")
+    (path / ".gitignore").write_text("work/\n")
+    _git(path, "add", ".gitignore")
+    _git(path, "commit", "-q", "-m", "init")
+    return path
+
+
+def _plan(results: Path, counter: Path) -> list[Step]:
+    """a -> b -> c and a -> d. a's output is not kept by the ledger (like a SAC buffer); b's is (like the
+    planner); c and d keep a small result (like an evaluation)."""
+    work = results / "work"
+
+    def out(name: str) -> str:
+        return str(step_dir(work, name) / "out.txt")
+
+    def cmd(name: str, reads: str | None, value: str) -> list[str]:
+        code = f"open({str(counter)!r}, 'a').write('{name}\\n'); "
+        code += f"v = open({reads!r}).read() + '{value}'; " if reads else f"v = '{value}'; "
+        code += f"open({out(name)!r}, 'w').write(v)"
+        return [sys.executable, "-c", code]
+
+    return [
+        Step("a", cmd("a", None, "1"), provides=("out.txt",)),
+        Step("b", cmd("b", out("a"), "2"), deps=("a",), keep=("out.txt",), provides=("out.txt",)),
+        Step("c", cmd("c", out("b"), "3"), deps=("b",), keep=("out.txt",)),
+        Step("d", cmd("d", out("a"), "4"), deps=("a",), keep=("out.txt",)),
+    ]
+
+
+def _runs(counter: Path) -> list[str]:
+    return counter.read_text().split() if counter.exists() else []
+
+
+def _stop_after(k: int):
+    """A log callback that interrupts the run (as Ctrl-C or SIGTERM would) once k steps have finished."""
+    finished = []
+
+    def log(line: str) -> None:
+        if line.startswith("[done]"):
+            finished.append(line)
+            if len(finished) == k:
+                raise KeyboardInterrupt
+
+    return log
+
+
+@pytest.mark.parametrize("stop_after", [0, 1, 2, 3, 4])
+def test_a_stopped_run_continues_in_a_fresh_clone_without_redoing_a_finished_step(tmp_path, stop_after):
+    origin = _repo(tmp_path / "origin")
+    results = origin / "results"
+    counter = tmp_path / "runs.txt"  # outside both clones: the commands are the same in each
+    ledger = Ledger(results / "steps", commit=True, log=lambda _: None)
+    try:
+        if stop_after:  # 0: stopped before its first step finished
+            run_steps(
+                _plan(results, counter),
+                results / "work",
+                1,
+                ledger=ledger,
+                log=_stop_after(stop_after),
+                poll_s=0.02,
+            )
+    except KeyboardInterrupt:
+        pass
+    finished = ORDER[:stop_after]
+    assert _runs(counter) == finished
+    # each finished step is its own commit, holding only its entry
+    log = _git(origin, "log", "--format=%s")
+    subjects = [line for line in log.splitlines() if line.startswith("reproduce")]
+    expected = [f"reproduce results: {n} finished" for n in reversed(finished)]
+    assert [s.split(" (")[0] for s in subjects] == expected
+
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(origin), str(clone)], check=True)
+    assert not (clone / "results" / "work").exists()  # the work folder is never committed
+    before = len(_runs(counter))
+    steps = _plan(clone / "results", counter)
+    status = run_steps(
+        steps,
+        clone / "results" / "work",
+        1,
+        log=lambda _: None,
+        poll_s=0.02,
+        ledger=Ledger(clone / "results" / "steps", commit=True, log=lambda _: None),
+    )
+    reran = _runs(counter)[before:]
+    # nothing finished runs as itself again; `a` runs again only to give a still-pending dependent its
+    # uncommitted output
+    pending = [n for n in ORDER if n not in finished]
+    needs_a = "a" in finished and any(n in pending for n in ("b", "d"))
+    assert sorted(reran) == sorted(pending + (["a"] if needs_a else []))
+    assert status["a"] == ("rebuilt" if needs_a else "cached" if "a" in finished else "done")
+    for name in ORDER:
+        if name != "a":
+            assert status[name] == ("cached" if name in finished else "done")
+    # the outputs chain through restored and rebuilt steps
+    work = clone / "results" / "work"
+    assert (step_dir(work, "c") / "out.txt").read_text() == "123"
+    assert (step_dir(work, "d") / "out.txt").read_text() == "14"
+    # the clone's ledger has every step, a rebuilt step's entry unchanged from the original run
+    for name in ORDER:
+        assert Ledger(clone / "results" / "steps").entry(name)["hash"] == step_hashes(steps, work)[name]
+    assert _git(clone, "status", "--porcelain") == ""  # every entry committed, nothing left over
+
+
+def test_config_hashes_do_not_depend_on_where_the_clone_lives(tmp_path):
+    """The real cpu-mt10 plan built in two places has the same hashes (paths are placeholders), and an edited
+    preset value changes the hash of the steps it reaches and only those."""
+    import dataclasses
+
+    sys.path.insert(0, str(REPO_ROOT / "eval"))
+    from reproduce_lib.plan import build_plan
+    from reproduce_lib.presets import PRESETS
+
+    p = PRESETS["cpu-mt10"]
+    tables = ("main", "multitask", "forgetting")
+    here = build_plan(p, tables, REPO_ROOT / "eval" / "results" / p.name / "work")
+    there = build_plan(p, tables, tmp_path / "elsewhere" / "work")
+    h_here = step_hashes(list(here.steps.values()), here.work)
+    assert h_here == step_hashes(list(there.steps.values()), there.work)
+    edited = build_plan(dataclasses.replace(p, pretrain_steps=p.pretrain_steps + 1), tables, here.work)
+    h_edit = step_hashes(list(edited.steps.values()), edited.work)
+    sac_and_data = [n for n in h_here if n.startswith(("sac_", "eval_sac_", "data_"))]
+    assert sac_and_data and all(h_edit[n] == h_here[n] for n in sac_and_data)
+    downstream = [n for n in h_edit if n not in h_here or h_edit[n] != h_here[n]]
+    assert all(n.startswith(("pretrain_", "ft", "eval_ft", "eval_pretrain")) for n in downstream)
+    assert len(downstream) == len(edited.steps) - len(sac_and_data)
+
+
+def test_stale_and_half_written_entries_are_redone(tmp_path):
+    results = tmp_path / "results"
+    counter = tmp_path / "runs.txt"
+    ledger = Ledger(results / "steps", log=lambda _: None)
+    steps = _plan(results, counter)
+    assert set(run_steps(steps, results / "work", 1, ledger=ledger, log=lambda _: None).values()) == {"done"}
+    import shutil
+
+    shutil.rmtree(results / "work")  # as in a fresh clone
+    # c's entry was written for another command (a preset edited since); d's copy was interrupted
+    entry = ledger.folder("c") / "done.json"
+    entry.write_text(json.dumps({**json.loads(entry.read_text()), "hash": "0" * 20}))
+    (ledger.folder("d") / "done.json").unlink()
+    logs: list[str] = []
+    status = run_steps(steps, results / "work", 1, ledger=ledger, log=logs.append, poll_s=0.02)
+    assert status == {"a": "rebuilt", "b": "cached", "c": "done", "d": "done"}
+    assert _runs(counter) == ORDER + ["a", "c", "d"]
+    assert any(line.startswith("[stale] c") for line in logs)
+    assert ledger.entry("c")["hash"] == step_hashes(steps, results / "work")["c"]
+    assert ledger.entry("d") is not None
+
+
+def test_the_report_renders_from_the_ledger_alone(tmp_path):
+    """The smoke plan's made-up outputs go into the ledger; with the work folder gone (a fresh clone), the
+    restored steps give the same report: evaluation summaries, metrics and buffer statistics all kept."""
+    import shutil
+
+    import numpy as np
+    from reproduce_lib.plan import build_plan
+    from reproduce_lib.presets import PRESETS
+    from reproduce_lib.report import write_report
+
+    plan = build_plan(PRESETS["smoke"], ("main", "forgetting"), tmp_path / "work")
+    _fabricate_outputs(_rp(), plan, np.random.default_rng(0))
+    steps = list(plan.steps.values())
+    ledger = Ledger(tmp_path / "steps", log=lambda _: None)
+    logs: list[str] = []
+    status = run_steps(steps, plan.work, 2, ledger=ledger, log=logs.append)
+    assert set(status.values()) == {"cached"}
+    assert sum(line.startswith("[recorded]") for line in logs) == len(steps)
+    before = write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+    summary = ledger.folder("eval_ft_reach-v3_multi_bc_seed0__reach-v3") / "out" / "eval_summary.json"
+    kept = json.loads(summary.read_text())
+    assert "video_paths" not in json.dumps(kept) and kept["per_group"]["reach-v3"]["pc_success"] >= 0
+
+    shutil.rmtree(plan.work)
+    restore_finished(steps, plan.work, ledger)
+    after = write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+
+    def body(text: str) -> list[str]:  # the generation time and the ledger line differ
+        return [line for line in text.splitlines() if not line.startswith(("Generated", "- Ledger"))]
+
+    assert body(after) == body(before)
+    assert "| reach-v3 | 4 ep, 2,000 tr," in after  # from buffer_stats.json: the buffer itself is gone
+    assert not any((step_dir(plan.work, s.name) / "out" / "reach-v3.npz").exists() for s in steps)
+    assert "- Ledger: " in after and f"{len(steps)} finished steps" in after
+
+
+def _rp():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", REPO_ROOT / "eval" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_ray_executor_runs_a_tiny_plan_on_a_local_instance(tmp_path):
+    from reproduce_lib.executors import RayExecutor
+
+    results = tmp_path / "results"
+    counter = tmp_path / "runs.txt"
+    steps = _plan(results, counter)
+    steps.append(Step("e", [sys.executable, "-c", "raise SystemExit(5)"], deps=("c",)))
+    steps.append(Step("f", [sys.executable, "-c", "pass"], deps=("e",)))
+    executor = RayExecutor(num_cpus=2)
+    try:
+        assert executor.cluster_cpus() == 2
+        logs: list[str] = []
+        status = run_steps(
+            steps,
+            results / "work",
+            2,
+            ledger=Ledger(results / "steps", log=lambda _: None),
+            executor=executor,
+            log=logs.append,
+            poll_s=0.05,
+        )
+    finally:
+        executor.close()
+    assert status == {"a": "done", "b": "done", "c": "done", "d": "done", "e": "failed", "f": "skipped"}
+    assert sorted(_runs(counter)) == ORDER
+    assert (step_dir(results / "work", "c") / "out.txt").read_text() == "123"
+    assert any("[FAILED] e (exit 5)" in line for line in logs)
+    assert Ledger(results / "steps").entry("d")["name"] == "d"
+
+
+def test_reproduce_cli_takes_the_executor_and_ledger_flags(tmp_path, capsys):
+    rp = _rp()
+    with pytest.raises(SystemExit):
+        rp.main(["--preset=smoke", "--executor=slurm"])
+    assert "invalid choice: 'slurm'" in capsys.readouterr().err
+    assert rp.main(["--preset=smoke", "--dry_run", "--executor=ray", f"--results_dir={tmp_path}"]) == 0
+    assert "steps would run (0 cached)" in capsys.readouterr().out
