@@ -86,3 +86,55 @@ def _run(cmd: list[str], timeout: int, env: dict | None) -> subprocess.Completed
         **(env or {}),
     }
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO_ROOT)
+
+
+def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, float]:
+    """Write, for every step of `plan`, the files its CLI writes (done.json, eval_info.json, metrics.csv, the
+    SAC buffer), with made-up numbers; return eval step name -> success written. Fine-tune runs named in
+    `no_op` never applied their regulariser."""
+    import json
+
+    from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns
+
+    sys.path.insert(0, str(REPO_ROOT / "eval"))
+    from reproduce_lib.steps import step_dir
+
+    written = {}
+    for s in plan.steps.values():
+        folder = step_dir(plan.work, s.name)
+        (folder / "out").mkdir(parents=True)
+        kind = s.meta["kind"]
+        if kind == "sac":
+            n = s.meta["steps"]
+            dones = np.zeros(n, np.float32)
+            dones[499::500] = 1
+            success = (rng.random(n) < 0.002).astype(np.float32)
+            np.savez(
+                folder / "out" / f"{s.meta['task']}.npz",
+                observations=np.zeros((n, 39), np.float32),
+                actions=np.zeros((n, 4), np.float32),
+                rewards=np.zeros(n, np.float32),
+                dones=dones,
+                success=success,
+            )
+        elif kind == "eval":
+            groups = {t: {"pc_success": float(rng.integers(0, 101))} for t in s.meta["tasks"]}
+            (folder / "out" / "eval_info.json").write_text(json.dumps({"per_group": groups}))
+            written[s.name] = groups
+        elif kind == "finetune_multi":
+            tasks = list(s.meta["tasks"])
+            columns = per_task_columns(tasks)  # none for one task
+            log = MetricsLog(folder / "out" / "metrics.csv", extra_columns=columns)
+            for it in range(1, 4):
+                per_task = {f"eval_success_rate/{t}": it / 4 for t in tasks if columns}
+                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it * len(tasks),
+                            "seed_env_steps": 2000, "eval_success_rate": 0.5, "reg_updates": 4,
+                            **per_task})  # fmt: skip
+        elif kind == "finetune":
+            log = MetricsLog(folder / "out" / "metrics.csv")
+            reg_updates = 0 if s.name in no_op else 4
+            for it in range(1, 4):
+                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it, "seed_env_steps": 500,
+                            "eval_success_rate": it / 4, "reg_updates": reg_updates})  # fmt: skip
+        (folder / "done.json").write_text(json.dumps({"name": s.name, "cmd": s.cmd, "wall_s": 60.0}))
+    return written

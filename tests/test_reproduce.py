@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import fabricate_step_outputs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -145,7 +146,7 @@ def test_multitask_report_from_finished_steps(rp, tmp_path):
 
     p = rp.PRESETS["cpu-multitask"]
     plan = rp.build_plan(p, ("main", "multitask"), tmp_path / "work")
-    written = _fabricate_outputs(rp, plan, np.random.default_rng(3))
+    written = fabricate_step_outputs(plan, np.random.default_rng(3))
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     text = rp.write_report(plan, tmp_path, status, elapsed_s=5.0).read_text()
     assert "## One planner fine-tuned on several tasks at once vs per-task copies" in text
@@ -319,61 +320,12 @@ def test_ordering_verdicts_on_hand_made_numbers(rp):
     assert zero.within_noise is True and "2 standard errors = 0.0" not in zero.text
 
 
-def _fabricate_outputs(rp, plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, float]:
-    """Write, for every step of `plan`, the files its CLI writes (done.json, eval_info.json, metrics.csv, the
-    SAC buffer), with made-up numbers; return eval step name -> success written. Fine-tune runs named in
-    `no_op` never applied their regulariser."""
-    import numpy as np
-
-    from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns
-
-    written = {}
-    for s in plan.steps.values():
-        folder = rp.step_dir(plan.work, s.name)
-        (folder / "out").mkdir(parents=True)
-        kind = s.meta["kind"]
-        if kind == "sac":
-            n = s.meta["steps"]
-            dones = np.zeros(n, np.float32)
-            dones[499::500] = 1
-            success = (rng.random(n) < 0.002).astype(np.float32)
-            np.savez(
-                folder / "out" / f"{s.meta['task']}.npz",
-                observations=np.zeros((n, 39), np.float32),
-                actions=np.zeros((n, 4), np.float32),
-                rewards=np.zeros(n, np.float32),
-                dones=dones,
-                success=success,
-            )
-        elif kind == "eval":
-            groups = {t: {"pc_success": float(rng.integers(0, 101))} for t in s.meta["tasks"]}
-            (folder / "out" / "eval_info.json").write_text(json.dumps({"per_group": groups}))
-            written[s.name] = groups
-        elif kind == "finetune_multi":
-            tasks = list(s.meta["tasks"])
-            columns = per_task_columns(tasks)  # none for one task
-            log = MetricsLog(folder / "out" / "metrics.csv", extra_columns=columns)
-            for it in range(1, 4):
-                per_task = {f"eval_success_rate/{t}": it / 4 for t in tasks if columns}
-                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it * len(tasks),
-                            "seed_env_steps": 2000, "eval_success_rate": 0.5, "reg_updates": 4,
-                            **per_task})  # fmt: skip
-        elif kind == "finetune":
-            log = MetricsLog(folder / "out" / "metrics.csv")
-            reg_updates = 0 if s.name in no_op else 4
-            for it in range(1, 4):
-                log.append({"iteration": it, "phase": "train", "env_steps": 1000 * it, "seed_env_steps": 500,
-                            "eval_success_rate": it / 4, "reg_updates": reg_updates})  # fmt: skip
-        (folder / "done.json").write_text(json.dumps({"name": s.name, "cmd": s.cmd, "wall_s": 60.0}))
-    return written
-
-
 def test_report_from_finished_steps(rp, tmp_path):
     import numpy as np
 
     p = rp.PRESETS["smoke"]
     plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
-    written = _fabricate_outputs(rp, plan, np.random.default_rng(0))
+    written = fabricate_step_outputs(plan, np.random.default_rng(0))
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     assert set(status.values()) == {"cached"}
     report = rp.write_report(plan, tmp_path, status, elapsed_s=12.0)
@@ -415,7 +367,7 @@ def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
     p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "bc_only"))
     plan = rp.build_plan(p, ("main",), tmp_path / "work")
     no_op = ("ft_reach-v3_multi_bc_only_seed0", "ft_reach-v3_multi_bc_seed0")
-    written = _fabricate_outputs(rp, plan, np.random.default_rng(1), no_op=no_op)
+    written = fabricate_step_outputs(plan, np.random.default_rng(1), no_op=no_op)
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
     bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
@@ -436,7 +388,7 @@ def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
 
     p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "pretrain", "bc_only"))
     plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
-    _fabricate_outputs(rp, plan, np.random.default_rng(2), no_op=("ft_reach-v3_multi_bc_only_seed0",))
+    fabricate_step_outputs(plan, np.random.default_rng(2), no_op=("ft_reach-v3_multi_bc_only_seed0",))
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     text = rp.write_report(plan, tmp_path, status, elapsed_s=34.5).read_text()
     assert "no-op (1 of 1 finished seed: no success to imitate)" in text
@@ -483,7 +435,7 @@ def test_metrics_folder_holds_the_reported_runs_only(rp, tmp_path):
     import numpy as np
 
     plan = rp.build_plan(rp.PRESETS["smoke"], ("main",), tmp_path / "work")
-    _fabricate_outputs(rp, plan, np.random.default_rng(3))
+    fabricate_step_outputs(plan, np.random.default_rng(3))
     (tmp_path / "metrics").mkdir()
     (tmp_path / "metrics" / "ft_reach-v3_multi_kl_seed7.csv").write_text("iteration\n1\n")
     status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_reproduce import _fabricate_outputs
+from helpers import fabricate_step_outputs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "eval"))
@@ -194,7 +194,7 @@ def test_the_report_renders_from_the_ledger_alone(tmp_path):
     from reproduce_lib.report import write_report
 
     plan = build_plan(PRESETS["smoke"], ("main", "forgetting"), tmp_path / "work")
-    _fabricate_outputs(_rp(), plan, np.random.default_rng(0))
+    fabricate_step_outputs(plan, np.random.default_rng(0))
     steps = list(plan.steps.values())
     ledger = Ledger(tmp_path / "steps", log=lambda _: None)
     logs: list[str] = []
