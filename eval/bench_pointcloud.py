@@ -3,7 +3,7 @@
     python eval/bench_pointcloud.py                      # door, hammer, pen on one core, 84x84, 512 points
     python eval/bench_pointcloud.py --tasks door --steps 1000 --cores 2
 
-The goal (issue 4) is >= 150 point-cloud env steps/s on one core at 84x84 and 512 points. The run is pinned
+The goal is >= 150 point-cloud env steps/s on one core at 84x84 and 512 points. The run is pinned
 to `--cores` CPU cores (Mesa's software GL included) and torch to as many threads; on one core Mesa's
 llvmpipe renders in the calling thread (LP_NUM_THREADS=0) instead of handing tiles to a worker thread.
 Random actions; an episode ends at the env's limit or success and is reset. The per-stage times split

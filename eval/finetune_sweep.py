@@ -1,4 +1,4 @@
-"""Fine-tune settings or regularisers side by side, over tasks and seeds, scored by lerobot-eval (issue 11).
+"""Fine-tune settings or regularisers side by side, over tasks and seeds, scored by lerobot-eval.
 
     .venv/bin/python eval/finetune_sweep.py --policy_path=CKPT --tasks=reach-v3,drawer-close-v3 \
         --seeds=0,1,2 --arm 'bc=--finetune.reg=bc' --arm 'none=--finetune.reg=none' \

@@ -1,4 +1,4 @@
-"""The learning effect of SODP fine-tuning (issue 5): reg=bc vs reg=none from one pre-trained planner.
+"""The learning effect of SODP fine-tuning: reg=bc vs reg=none from one pre-trained planner.
 
     .venv/bin/python eval/learning_effect.py --dataset_root=DATA --dataset_repo_id=local/suboptimal \
         --tasks=reach-v3,drawer-close-v3 --output_dir=outputs/learning_effect [--policy_path=CKPT] \

@@ -1,4 +1,4 @@
-"""Reproduce SODP's claims at CPU scale with our own CLIs (issue 6).
+"""Reproduce SODP's claims at CPU scale with our own CLIs.
 
     python eval/reproduce.py --preset=cpu-small [--tables=main,forgetting,quality,lambda,transfer] [--dry_run]
 

@@ -1,6 +1,6 @@
 """SODPConfig: `--policy.type=sodp`.
 
-A conditional diffusion planner over action chunks (SODP, arXiv 2409.19949, §2 of our SODP.md): no task id, no
+A conditional diffusion planner over action chunks (SODP, arXiv 2409.19949; docs/method.md §2): no task id, no
 language and no return conditioning. Inputs are state vectors (`observation.state`,
 `observation.environment_state`) and/or a DP3-style point cloud (`observation.pointcloud`, (N, 3) or (N, 6)).
 """
@@ -94,7 +94,7 @@ class SODPConfig(PreTrainedConfig):
     # Floor on that sampler's per-denoising-step std (> 0: PPO needs the last step's log-prob).
     chain_min_std: float = 0.1
 
-    # EMA of the weights, used for inference. `ema_power` warms the decay up as (1 + step/10)^-power.
+    # EMA of the weights, used for inference (its decay warms up with `ema_power`, below).
     use_ema: bool = True
     # Largest EMA decay.
     ema_decay: float = 0.995

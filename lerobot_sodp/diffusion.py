@@ -1,7 +1,7 @@
 """Noise schedule, pre-training loss and the stochastic DDIM reverse step with its Gaussian log-probability.
 
 Pre-training, inference and RL fine-tuning all call these functions, so the probability that the fine-tuner
-optimises is exactly the one the policy samples from (SODP.md §2-3). A denoiser is any callable
+optimises is exactly the one the policy samples from (docs/method.md §2-3). A denoiser is any callable
 `eps_fn(a_k: (B, H, A), t: int, cond: (B, C)) -> (B, H, A)`; `t` is a training timestep in [0, K).
 """
 

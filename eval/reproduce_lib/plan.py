@@ -27,7 +27,7 @@ BIN = Path(sys.executable).parent
 TABLES = ("main", "transfer", "forgetting", "quality", "lambda", "adroit", "multitask")
 MAIN_SELECT = "first:0.5"
 NEAR_OPTIMAL = "last:0.5"
-# SODP.md §1: on Adroit the planner pre-trains on the first 30% of an RL agent's experience per task.
+# docs/method.md §1: on Adroit the planner pre-trains on the first 30% of an RL agent's experience per task.
 ADROIT_SELECT = "first:0.3"
 ADROIT_CONFIG = "policies/sodp_adroit_pointcloud.json"
 

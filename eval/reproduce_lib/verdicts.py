@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# The paper's orderings (SODP.md §4): (claim, better method, worse method)
+# The paper's orderings (docs/method.md §4): (claim, better method, worse method)
 CLAIMS = (
     ("bc > kl", "bc", "kl"),
     ("bc > pretrain", "bc", "pretrain"),

@@ -1,8 +1,8 @@
 """`--env.type=adroit`: Adroit hand door / hammer / pen with DP3-style point-cloud observations for LeRobot.
 
-SODP's point-cloud results are on these three tasks (SODP.md §1). This module stays cheap to import: MuJoCo,
-gymnasium-robotics and open3d load only when an env is made. The per-task numbers below are measured from the
-gymnasium-robotics 1.4 scenes (see `datasets/adroit_pointcloud.md`).
+SODP's point-cloud results are on these three tasks (docs/method.md §1). This module stays cheap to import:
+MuJoCo, gymnasium-robotics and open3d load only when an env is made. The per-task numbers below are read from
+the gymnasium-robotics 1.4 scenes (see `datasets/adroit_pointcloud.md`).
 """
 
 from __future__ import annotations

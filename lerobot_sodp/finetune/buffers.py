@@ -1,4 +1,4 @@
-"""The target buffer of BC regularisation (SODP.md §3): the agent's own successful experience.
+"""The target buffer of BC regularisation (docs/method.md §3): the agent's own successful experience.
 
 It holds (normalised observation window, sampled chunk a^0) pairs of successful episodes only: seeded with the
 pre-trained planner's successful rollouts, then every successful online episode; FIFO, bounded.

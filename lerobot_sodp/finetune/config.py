@@ -1,7 +1,7 @@
 """Configs of `lerobot-sodp-finetune`: the fine-tune hyperparameters (`--finetune.*`) and the pipeline around
 them.
 
-Every field has a one-line comment; defaults follow SODP.md §3 and DPPO where the paper is silent
+Every field has a one-line comment; defaults follow docs/method.md §3 and DPPO where the paper is silent
 (**[ours]**).
 """
 

@@ -1,5 +1,5 @@
-"""The fine-tune objective (SODP.md §3): PPO's clipped surrogate at every fine-tuned denoising step, and the
-regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage.
+"""The fine-tune objective (docs/method.md §3): PPO's clipped surrogate at every fine-tuned denoising step,
+and the regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage.
 
 Small pure functions over tensors; the trainer composes them. The regularisers call the same methods as
 pre-training (`SODPPlanner.loss`) and the sampler (`NoiseSchedule.step_distribution`), so what is

@@ -1,5 +1,5 @@
-"""The fine-tune loop (SODP.md §3), CleanRL style: setup, then per iteration rollout -> advantage -> update,
-with evaluation, metrics and checkpoints around it.
+"""The fine-tune loop (docs/method.md §3), CleanRL style: setup, then per iteration rollout -> advantage ->
+update, with evaluation, metrics and checkpoints around it.
 
 Iterations first seed the target buffer (rollouts of the pre-trained planner with no planner update; the
 critic, when there is one, is fitted on them), then fine-tune; every env step counts in `total_env_steps`,

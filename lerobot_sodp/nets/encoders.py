@@ -1,4 +1,4 @@
-"""Observation encoders: a state MLP and the DP3-style point-cloud encoder (SODP.md §2)."""
+"""Observation encoders: a state MLP and the DP3-style point-cloud encoder (docs/method.md §2)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""`lerobot-sodp-finetune`: RL fine-tuning of a pre-trained SODP planner (SODP.md §3), on one task or on
-several at once (one planner, one checkpoint; `--env.task=a,b,...` or `mt10`, n_envs >= the task count).
+"""`lerobot-sodp-finetune`: RL fine-tuning of a pre-trained SODP planner (docs/method.md §3), on one task or
+on several at once (one planner, one checkpoint; `--env.task=a,b,...` or `mt10`, n_envs >= the task count).
 
     lerobot-sodp-finetune --policy.path=outputs/pretrain/checkpoints/last/pretrained_model \
         --env.type=metaworld_state --env.task=reach-v3 --finetune.n_envs=4 --finetune.total_env_steps=100000 \

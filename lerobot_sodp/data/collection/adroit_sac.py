@@ -1,7 +1,7 @@
 """SAC on Adroit that acts on the flat state and records the point clouds it saw, in DP3's zarr layout.
 
 SODP pre-trains on the first 30% of an RL agent's experience per Adroit task, observed as point clouds
-(SODP.md §1). SAC learns from `state_vector()` (point clouds would make it far slower), while every
+(docs/method.md §1). SAC learns from `state_vector()` (point clouds would make it far slower), while every
 transition's point cloud and hand state are recorded alongside, in insertion order:
 
     lerobot-sodp-collect --env.type=adroit --env.task=door --behavior=sac --sac.steps=100000 --output_dir=D
