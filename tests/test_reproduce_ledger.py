@@ -265,3 +265,43 @@ def test_reproduce_cli_takes_the_executor_and_ledger_flags(tmp_path, capsys):
     assert "invalid choice: 'slurm'" in capsys.readouterr().err
     assert rp.main(["--preset=smoke", "--dry_run", "--executor=ray", f"--results_dir={tmp_path}"]) == 0
     assert "steps would run (0 cached)" in capsys.readouterr().out
+
+
+def test_cpu_mt10_plan_follows_its_preset():
+    """10 SAC data runs that are also the SAC row (evaluated right after them, no separate baseline runs),
+    one planner, 3 core variants x 10 tasks x 2 seeds, one multi-task fine-tune (one seed), and forgetting
+    for SODP on the 3 chosen tasks only."""
+    import dataclasses
+
+    from reproduce_lib.plan import build_plan
+    from reproduce_lib.presets import MT10, PRESETS
+
+    p = PRESETS["cpu-mt10"]
+    plan = build_plan(p, ("main", "multitask", "forgetting"), Path("/nonexistent/work"))
+    names = list(plan.steps)
+    sac = plan.find(kind="sac")
+    assert sorted(s.meta["task"] for s in sac) == sorted(MT10) and {s.meta["steps"] for s in sac} == {40_000}
+    sac_evals = [n for n in names if n.startswith("eval_sac_")]
+    assert len(sac_evals) == 10
+    assert max(names.index(n) for n in sac_evals) < names.index("data_multi_first0.5")
+    assert len(plan.planners) == 1 and plan.planners["multi"].steps == 20_000
+    runs = plan.find(kind="finetune")
+    assert len(runs) == 60 and {s.meta["variant"] for s in runs} == {"bc", "none", "bc_only"}
+    assert [s.meta["seed"] for s in plan.find(kind="finetune_multi")] == [0]
+    forgetting = [n for n in names if n.endswith("__others")]
+    assert sorted(forgetting) == sorted(
+        f"eval_ft_{t}_multi_bc_seed{s}__others"
+        for t in ("reach-v3", "drawer-close-v3", "window-open-v3")
+        for s in (0, 1)
+    )
+    assert all(len(plan.steps[n].meta["tasks"]) == 9 for n in forgetting)
+    # without the preset's restrictions: every main run is evaluated on the others, and the SAC row is a
+    # separate 100k-step run per task
+    loose = dataclasses.replace(p, forgetting_tasks=None, forgetting_variants=None, sac_baseline_steps=None)
+    loose_plan = build_plan(loose, ("main", "forgetting"), Path("/nonexistent/work"))
+    assert sum(n.endswith("__others") for n in loose_plan.steps) == 60
+    assert {s.meta["steps"] for s in loose_plan.find(kind="sac")} == {40_000, 100_000}
+    # the ledger keeps the planner and its data, not the fine-tuned checkpoints or the SAC buffers
+    assert plan.steps["pretrain_multi_first0.5_s20000"].keep == ("out/checkpoints/last/pretrained_model",)
+    assert plan.steps["data_multi_first0.5"].keep == ("out",) and plan.steps["data_multi_last0.5"].keep == ()
+    assert "model.safetensors" in runs[0].provides[0] and all("checkpoints" not in k for k in runs[0].keep)

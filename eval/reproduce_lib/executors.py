@@ -84,7 +84,14 @@ class RayExecutor:
         self._owns = not ray.is_initialized()
         if self._owns:
             kwargs = {"address": address} if address else {"num_cpus": num_cpus}
-            ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+            for attempt in range(3):
+                try:
+                    ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+                    break
+                except Exception as e:  # Ray gives its raylet a fixed 30 s to start: a busy machine misses it
+                    if "timed out during startup" not in str(e) or attempt == 2:
+                        raise
+                    ray.shutdown()
         # this module is not importable on the workers (eval/ is not installed): ship the task body by value
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
         self._task = ray.remote(_run_step)

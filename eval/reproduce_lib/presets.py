@@ -262,7 +262,7 @@ class CpuMt10(Preset):
     SAC buffers (no task id, no reward); the SAC data runs themselves, evaluated at the end of their 40k
     steps, are the single-task SAC row; one planner fine-tuned on all 10 at once at the same total budget
     (`multitask`); forgetting on 3 tasks (`forgetting`). Run it with
-    `--tables=main,multitask,forgetting --ledger`: every finished step is committed under
+    `--tables=main,multitask,forgetting --commit`: every finished step is committed under
     `eval/results/cpu-mt10/steps/`, so any clone continues it. Its cost is in eval/README.md."""
 
     name: str = "cpu-mt10"

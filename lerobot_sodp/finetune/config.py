@@ -62,7 +62,9 @@ class FinetuneConfig:
     env_timeout_s: float = 120.0
     # How many times per run crashed/hung env workers are restarted before giving up.
     max_env_restarts: int = 5
-    # Constant factor on the chunk reward (the sum of env rewards over its executed steps).
+    # Constant factor on the chunk reward (the sum of env rewards over its executed steps), applied after the
+    # running scale: it sets the size of the critic's targets. No effect with advantage=whiten (it
+    # standardises the reward).
     reward_scale: float = 1.0
     # Divide rewards by the running std of the discounted return (DPPO), so the critic's targets stay near
     # unit size whatever the env's reward scale.

@@ -339,14 +339,16 @@ class Finetuner:
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Advantage phase: (advantages, returns, values), each (T, N); returns/values only for gae.
 
-        Rewards are first scaled (constant, then the running return std of their task); GAE bootstraps
-        time-limit truncations from V(last window) and stops the return at true terminations only.
-        Advantages are standardised within each task."""
-        rewards = storage.rewards * self.ft.reward_scale
+        Rewards are divided by the running return std of their task, then multiplied by the constant
+        reward_scale (in this order, as DPPO: a constant applied first would cancel in the std); GAE
+        bootstraps time-limit truncations from V(last window) and stops the return at true terminations
+        only. Advantages are standardised within each task."""
+        rewards = storage.rewards
         if self.return_scaler is not None:
             rewards = self.return_scaler.update_and_scale(
                 rewards, storage.dones, self.columns, reduce_sum=self.procs.sum
             )
+        rewards = rewards * self.ft.reward_scale
         if self.critic is None:
             return whiten_per_task(rewards, self.columns), None, None
         values = self._values(storage.obs)
