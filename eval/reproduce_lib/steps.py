@@ -18,6 +18,7 @@ import json
 import shlex
 import shutil
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -100,9 +101,15 @@ def _in_dependency_order(steps: list[Step]) -> list[Step]:
 
 
 def step_hashes(steps: list[Step], work: Path) -> dict[str, str]:
-    """name -> config hash, with the work folder and the repository as placeholders in the commands."""
+    """name -> config hash, with the work folder, the environment's scripts and the repository as placeholders
+    in the commands (a venv elsewhere reads as the repository's own .venv)."""
     work = Path(work)
-    anchors = [(str(work.resolve()), "<work>"), (str(work), "<work>"), (str(REPO_ROOT), "<repo>")]
+    anchors = [
+        (str(work.resolve()), "<work>"),
+        (str(work), "<work>"),
+        (str(Path(sys.executable).parent), "<repo>/.venv/bin"),
+        (str(REPO_ROOT), "<repo>"),
+    ]
     hashes: dict[str, str] = {}
     for s in _in_dependency_order(steps):
         hashes[s.name] = config_hash(s.cmd, [hashes[d] for d in s.deps], anchors)
