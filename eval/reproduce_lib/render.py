@@ -169,6 +169,14 @@ def _data(r: dict, p: SimpleNamespace) -> list[str]:
     ]
 
 
+def _name(key: str, p: SimpleNamespace) -> str:
+    """A method's row label; SAC's says its budget when it is not the fine-tune's."""
+    sac_budget = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
+    if key == "sac" and sac_budget != p.ft_env_steps:
+        return f"SAC from scratch, {sac_budget:,} env steps (the data runs)"
+    return NAMES[key]
+
+
 def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
     tasks = list(p.finetune_tasks)
     rows = []
@@ -187,7 +195,7 @@ def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
                     else f"{cell} (BC no-op in {seeds})"
                 )
             cells.append(cell)
-        rows.append([NAMES[key], *cells, _mean_over_tasks(nums, tasks)])
+        rows.append([_name(key, p), *cells, _mean_over_tasks(nums, tasks)])
     lines = [
         "## Main table: success (%) on the fine-tune tasks",
         "",
@@ -217,7 +225,7 @@ def _costs(r: dict, p: SimpleNamespace) -> list[str]:
         else:
             rows.append([NAMES[c["method"]], f"{c['env_steps']:,.0f}", f"{c['seed_env_steps']:,.0f}",
                          f"{c['wall_s'] / 60:.1f}"])  # fmt: skip
-    rows.append([NAMES["sac"], f"{costs['sac']['env_steps']:,}", "-", _minutes(costs["sac"]["wall_s"])])
+    rows.append([_name("sac", p), f"{costs['sac']['env_steps']:,}", "-", _minutes(costs["sac"]["wall_s"])])
     return [
         "## Cost per run",
         "",
