@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 from reproduce_lib.plan import Plan
-from reproduce_lib.render import figure_tasks
+from reproduce_lib.render import figure_tasks, sac_budget
 
 
 def plot_curves(results: dict, out_dir: Path) -> list[Path]:
@@ -40,8 +40,7 @@ def plot_curves(results: dict, out_dir: Path) -> list[Path]:
                 ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
         sac = main["sac"].get(task)
         if sac:
-            sac_at = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
-            ax.plot([sac_at], [np.mean(sac)], "k*", markersize=12, label="SAC from scratch (final)")
+            ax.plot([sac_budget(p)], [np.mean(sac)], "k*", markersize=12, label="SAC from scratch (final)")
         single = main["pretrained_single"].get(task)
         if single:
             ax.plot([0], single, "s", color="gray", label="pre-trained single-task")

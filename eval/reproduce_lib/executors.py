@@ -16,6 +16,16 @@ from pathlib import Path
 from typing import Any
 
 
+def _terminate(proc: subprocess.Popen) -> None:
+    """SIGTERM, a minute to stop (the CLIs clean up their staging folders), then SIGKILL."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 class LocalExecutor:
     """Each step is a child process of this one, writing into its log file."""
 
@@ -36,12 +46,7 @@ class LocalExecutor:
 
     def stop(self, handle: Any) -> None:
         proc, fh = handle
-        proc.terminate()
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        _terminate(proc)
         fh.close()
 
     def describe(self, handle: Any) -> str:
@@ -58,11 +63,7 @@ def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: st
         try:
             return proc.wait()
         except BaseException:  # ray.cancel raises KeyboardInterrupt in the task: the command must end too
-            proc.terminate()
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _terminate(proc)
             raise
 
 

@@ -187,9 +187,9 @@ class Plan:
         keep = (CKPT,) if label == "multi" else (f"{CKPT}/config.json",)
         self.add(
             Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta, keep=keep,
-                 provides=(f"{CKPT}/model.safetensors",), gpus=1.0 if p.device.startswith("cuda") else 0.0)
+                 provides=(f"{CKPT}/model.safetensors",), gpus=self._gpus(1.0))
         )  # fmt: skip
-        ckpt = self.out(name) / "checkpoints" / "last" / "pretrained_model"
+        ckpt = step_dir(self.work, name) / CKPT
         planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps, env_type)
         self.planners[label] = planner
         return planner
@@ -319,11 +319,14 @@ class Plan:
 
     def _finetune_outputs(self) -> dict:
         """The ledger keeps a fine-tune's metrics and curve, not the checkpoint its evaluations read."""
-        gpus = 0.25 if self.preset.device.startswith("cuda") else 0.0  # four runs share one GPU
-        return {"keep": FINETUNE_KEEP, "provides": (f"{CKPT}/model.safetensors",), "gpus": gpus}
+        return {"keep": FINETUNE_KEEP, "provides": (f"{CKPT}/model.safetensors",), "gpus": self._gpus(0.25)}
+
+    def _gpus(self, share: float) -> float:
+        """A step's GPU request for Ray: `share` of a GPU on a CUDA preset (0.25: four share one), else 0."""
+        return share if self.preset.device.startswith("cuda") else 0.0
 
     def ft_ckpt(self, name: str) -> Path:
-        return self.out(name) / "checkpoints" / "last" / "pretrained_model"
+        return step_dir(self.work, name) / CKPT
 
     # ---- (5) evaluation
     def evaluate(
@@ -355,8 +358,7 @@ class Plan:
             f"--output_dir={self.out(name)}",
         ]
         meta = {"kind": "eval", "model": model_step, "tasks": tasks, "ddim_steps": ddim_steps}
-        gpus = 0.25 if p.device.startswith("cuda") else 0.0
-        return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta, gpus=gpus,
+        return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta, gpus=self._gpus(0.25),
                              keep=(EVAL_SUMMARY,), summarize=write_eval_summary))  # fmt: skip
 
     def evaluate_sac(self, sac_step: str, task: str) -> str:
@@ -416,10 +418,9 @@ def write_eval_summary(folder: Path) -> None:
 def write_buffer_stats(buffer: Path) -> None:
     """Episodes, transitions and success share of a SAC buffer and its halves, for the report's data table
     once the buffer itself (not committed) is gone."""
-    from reproduce_lib.results import buffer_stats  # results imports this module
+    from reproduce_lib.results import halves_stats  # results imports this module
 
-    stats = {sel: buffer_stats(buffer, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
-    (buffer.parent / "buffer_stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+    (buffer.parent / Path(BUFFER_STATS).name).write_text(json.dumps(halves_stats(buffer), indent=1) + "\n")
 
 
 def _add_sac_baselines(plan: Plan) -> None:

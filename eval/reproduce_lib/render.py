@@ -64,9 +64,14 @@ def figure_tasks(results: dict) -> list[str]:
 
 
 # ---------------------------------------------------------------- sections
+def sac_budget(p: SimpleNamespace) -> int:
+    """Env steps of the SAC-from-scratch runs (results.json of an earlier version: the fine-tune budget)."""
+    return getattr(p, "baseline_sac_steps", p.ft_env_steps)
+
+
 def _header(r: dict, p: SimpleNamespace) -> list[str]:
     seeds_txt = ", ".join(map(str, p.seeds))
-    sac_budget = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
+    sac_steps = sac_budget(p)
     lines = [
         f"# SODP reproduction: `{p.name}` preset",
         "",
@@ -95,15 +100,15 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         f"{p.ft_env_steps:,} env steps per run, seeds {seeds_txt}; "
         + (
             (
-                f"SAC from scratch gets the same {sac_budget:,} env steps, seeds "
-                if sac_budget == p.ft_env_steps
-                else f"SAC from scratch gets {sac_budget:,} env steps (the fine-tune starts from a planner "
+                f"SAC from scratch gets the same {sac_steps:,} env steps, seeds "
+                if sac_steps == p.ft_env_steps
+                else f"SAC from scratch gets {sac_steps:,} env steps (the fine-tune starts from a planner "
                 f"pre-trained on the first half of such runs), seeds "
             )
             + f"{', '.join(map(str, p.baseline_seeds))}"
             + (
                 f" (its seed-{p.collect_seed} run is the data run itself: same seed and budget)."
-                if sac_budget == p.sac_steps and p.collect_seed in p.baseline_seeds
+                if sac_steps == p.sac_steps and p.collect_seed in p.baseline_seeds
                 else "."
             )
             if p.baseline_seeds
@@ -171,9 +176,8 @@ def _data(r: dict, p: SimpleNamespace) -> list[str]:
 
 def _name(key: str, p: SimpleNamespace) -> str:
     """A method's row label; SAC's says its budget when it is not the fine-tune's."""
-    sac_budget = getattr(p, "baseline_sac_steps", p.ft_env_steps)  # absent from older results.json files
-    if key == "sac" and sac_budget != p.ft_env_steps:
-        return f"SAC from scratch, {sac_budget:,} env steps (the data runs)"
+    if key == "sac" and sac_budget(p) != p.ft_env_steps:
+        return f"SAC from scratch, {sac_budget(p):,} env steps (the data runs)"
     return NAMES[key]
 
 

@@ -20,6 +20,7 @@ from reproduce_lib.ledger import size_bytes
 from reproduce_lib.plan import (
     ADROIT_CONFIG,
     ADROIT_SELECT,
+    BUFFER_STATS,
     MAIN_SELECT,
     NEAR_OPTIMAL,
     REPO_ROOT,
@@ -66,6 +67,11 @@ def buffer_stats(path: Path, select: str) -> dict | None:
         "transitions": int(sum(lengths[i] for i in idx)),
         "success_share": 100.0 * float(np.mean(wins)) if wins else float("nan"),
     }
+
+
+def halves_stats(buffer: Path) -> dict[str, dict | None]:
+    """buffer_stats of the whole buffer, its first (pre-training) and its last (near-optimal) half."""
+    return {sel: buffer_stats(buffer, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
 
 
 def _shown(path: Path) -> str:
@@ -217,11 +223,8 @@ def _data(plan: Plan) -> dict[str, dict | None]:
     out: dict[str, dict | None] = {}
     for t in plan.preset.pretrain_tasks:
         buf = plan.sac_buffer(t)
-        kept = buf.parent / "buffer_stats.json"  # written when the step finished; the buffer is not committed
-        if not buf.exists() and kept.exists():
-            stats = json.loads(kept.read_text())
-        else:
-            stats = {sel: buffer_stats(buf, sel) for sel in ("all", MAIN_SELECT, NEAR_OPTIMAL)}
+        kept = buf.parent / Path(BUFFER_STATS).name  # written when the step finished; the buffer is not kept
+        stats = json.loads(kept.read_text()) if not buf.exists() and kept.exists() else halves_stats(buf)
         out[t] = None if stats["all"] is None else stats
     return out
 

@@ -117,7 +117,7 @@ def step_hashes(steps: list[Step], work: Path) -> dict[str, str]:
 
 
 def _finished_where(
-    work: Path, step: Step, digest: str, ledger: Ledger | None, cached: set[str]
+    work: Path, step: Step, digest: str, ledger: Ledger | None, finished: dict[str, str]
 ) -> str | None:
     """'work' or 'ledger' when the step finished with this config hash there; None otherwise. A work
     done.json without a hash (written before hashes existed) counts when its command matches and every
@@ -126,7 +126,7 @@ def _finished_where(
     if done is not None:
         if done.get("hash") == digest:
             return "work"
-        if "hash" not in done and done.get("cmd") == step.cmd and all(d in cached for d in step.deps):
+        if "hash" not in done and done.get("cmd") == step.cmd and all(d in finished for d in step.deps):
             return "work"
     if ledger is not None and ledger.has(step.name, digest):
         return "ledger"
@@ -142,7 +142,7 @@ def _plan_state(steps, work, ledger, hashes):
     by_name = {s.name: s for s in steps}
     where: dict[str, str] = {}
     for s in _in_dependency_order(steps):
-        place = _finished_where(work, s, hashes[s.name], ledger, set(where))
+        place = _finished_where(work, s, hashes[s.name], ledger, where)
         if place:
             where[s.name] = place
 
@@ -173,12 +173,7 @@ def _sync_ledger(steps, work, ledger, hashes, where, log) -> None:
             ledger.restore(s.name, step_dir(work, s.name))
             log(f"[restored] {s.name} from {ledger.folder(s.name)}")
         elif place == "work" and not ledger.has(s.name, hashes[s.name]):
-            folder = step_dir(work, s.name)
-            done = {**read_done(work, s.name), "hash": hashes[s.name]}
-            if s.summarize is not None:
-                s.summarize(folder)
-            _write_json(folder / DONE, done)
-            ledger.record(s.name, folder, s.keep, done, _message(ledger, s.name, done))
+            _seal(s, step_dir(work, s.name), {**read_done(work, s.name), "hash": hashes[s.name]}, ledger)
             log(f"[recorded] {s.name} into {ledger.folder(s.name)} (it had finished in the work folder)")
 
 
@@ -277,17 +272,14 @@ def run_steps(
                 wall = time.monotonic() - t0
                 folder = step_dir(work, name)
                 if code == 0:
-                    if s.summarize is not None:
-                        s.summarize(folder)
                     done = done_record(name, s.cmd, hashes[name], wall)
-                    _write_json(folder / DONE, done)
+                    # a rebuilt step keeps its ledger entry: it ran again only for its outputs
+                    _seal(s, folder, done, None if name in rebuild else ledger)
                     if name in rebuild:
                         status[name] = "rebuilt"
                         log(f"[rebuilt] {name} in {wall / 60:.1f} min (its ledger entry is kept as it was)")
                     else:
                         status[name] = "done"
-                        if ledger is not None:
-                            ledger.record(name, folder, s.keep, done, _message(ledger, name, done))
                         log(f"[done] {name} in {wall / 60:.1f} min")
                 else:
                     status[name] = "failed"
@@ -310,6 +302,15 @@ def run_steps(
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
     return status
+
+
+def _seal(step: Step, folder: Path, done: dict, ledger: Ledger | None) -> None:
+    """A finished step's compact files, then its done.json, then (with a ledger) its ledger entry."""
+    if step.summarize is not None:
+        step.summarize(folder)
+    _write_json(folder / DONE, done)
+    if ledger is not None:
+        ledger.record(step.name, folder, step.keep, done, _message(ledger, step.name, done))
 
 
 def _write_json(path: Path, record: dict) -> None:
