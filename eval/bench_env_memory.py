@@ -27,15 +27,16 @@ def env_config(env: str, task: str):
 def measure(env: str, task: str, n_envs: int, preload: bool) -> dict[str, float]:
     """Start n_envs async chunk-env workers as the fine-tuner does (plain: no preload, as before); MB per
     worker."""
+    from lerobot_sodp.envs import chunk_env
+    from lerobot_sodp.envs.split_calls import SplitVectorEnv
     from lerobot_sodp.envs.vector import make_vector_env
-    from lerobot_sodp.finetune import rollout
 
     cfg = env_config(env, task)
-    factory = rollout._ChunkEnvFactory(functools.partial(cfg.make_single_env, task), 2, 4)
-    modules = (rollout.__name__, *cfg.worker_modules) if preload else ()
+    factory = chunk_env.ChunkEnvFactory(functools.partial(cfg.make_single_env, task), 2, 4)
+    modules = (chunk_env.__name__, *cfg.worker_modules) if preload else ()
     vec = make_vector_env(factory, n_envs, use_async=True, preload=modules)
     try:
-        rollout.vec_reset(vec, list(range(n_envs)), timeout=None)
+        SplitVectorEnv(vec).reset(list(range(n_envs)), timeout=None)
         totals = {"Rss": 0, "Pss": 0, "Private_Dirty": 0}
         for proc in vec.processes:
             with open(f"/proc/{proc.pid}/smaps_rollup") as f:

@@ -30,25 +30,27 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def measure(trainer, args) -> tuple[float, float, float, float, int]:
     """One raw measurement then `args.iterations` fine-tune iterations on the same envs:
     (raw steps/s, fine-tune steps/s, rollout s, update s, fine-tune env steps)."""
-    from lerobot_sodp.finetune.rollout import vec_reset, vec_step_async, vec_step_wait
+    from lerobot_sodp.finetune.advantages import compute_advantages
+    from lerobot_sodp.finetune.rollout import rollout
     from lerobot_sodp.finetune.trainer import update_threads
+    from lerobot_sodp.finetune.update import update
 
     envs = trainer.train_env
     chunk_shape = envs.single_action_space.shape
     rng = np.random.default_rng(0)
     for vec, sl in zip(envs.groups, envs.slices, strict=True):
-        vec_reset(vec, list(range(args.n_envs))[sl], None)
+        vec.reset(list(range(args.n_envs))[sl], None)
     steps, t0 = 0, time.perf_counter()
     for _ in range(trainer.n_steps * args.iterations):  # every env stepping at once
         for vec in envs.groups:
             actions = rng.uniform(-1, 1, size=(vec.num_envs, *chunk_shape)).astype(np.float32)
-            vec_step_async(vec, actions)
+            vec.step_async(actions)
         for vec in envs.groups:
-            steps += int(np.sum(vec_step_wait(vec, None)[4]["chunk_env_steps"]))
+            steps += int(np.sum(vec.step_wait(None)[4]["chunk_env_steps"]))
     raw = steps / (time.perf_counter() - t0)
 
     if trainer.target is not None and len(trainer.target) == 0:  # BC needs pairs to train on
-        trainer.rollout()
+        rollout(trainer)
         st = trainer.storage
         for e in range(st.rewards.shape[1]):
             trainer.target.add_episode(
@@ -57,11 +59,11 @@ def measure(trainer, args) -> tuple[float, float, float, float, int]:
     steps, t_roll, t_upd = 0, 0.0, 0.0
     for _ in range(args.iterations):
         t0 = time.perf_counter()
-        trainer.rollout()
+        rollout(trainer)
         t1 = time.perf_counter()
-        adv, ret, _ = trainer.advantages(trainer.storage)
+        adv, ret, _ = compute_advantages(trainer, trainer.storage)
         with update_threads(args.update_threads):
-            trainer.update(trainer.storage, adv, ret)
+            update(trainer, trainer.storage, adv, ret)
         t_upd += time.perf_counter() - t1
         t_roll += t1 - t0
         steps += int(trainer.storage.env_steps.sum())
@@ -112,7 +114,7 @@ def run(args, overrides: dict) -> tuple[float, float]:
     import lerobot_sodp  # noqa: F401
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
+    from lerobot_sodp.finetune.run import build_run
 
     torch.set_num_threads(args.torch_threads)
     policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=[f"--device={args.device}"])
@@ -132,7 +134,7 @@ def run(args, overrides: dict) -> tuple[float, float]:
             ),
             output_dir=Path(tmp) / "run",
         )
-        trainer = Finetuner(cfg)
+        trainer = build_run(cfg)
         try:
             results = [measure(trainer, args) for _ in range(args.repeats)]
         finally:

@@ -25,9 +25,10 @@ def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: P
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
-    from lerobot_sodp.finetune.chain import rollout_pairs
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
+    from lerobot_sodp.finetune.rollout import rollout
+    from lerobot_sodp.finetune.run import build_run
+    from lerobot_sodp.finetune.storage import RolloutPairs
 
     policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=["--device=cpu"])
     policy.pretrained_path = Path(policy_path)
@@ -37,14 +38,14 @@ def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: P
         finetune=FinetuneConfig(n_envs=n_envs, n_init_episodes=0, eval_freq=-1, precision=precision),
         output_dir=out,
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
         torch.manual_seed(0)
-        trainer.rollout()
+        rollout(trainer)
     finally:
         trainer.close()
-    p = rollout_pairs(trainer.storage, trainer.chain.ft_indices)
-    return trainer, (p["obs"], p["x_t"], p["x_next"], p["step"]), p["old_log_probs"]
+    p = RolloutPairs(trainer.storage, trainer.chain.ft_indices).all()
+    return trainer, (p.obs, p.x_t, p.x_next, p.step), p.old_log_probs
 
 
 def main() -> None:

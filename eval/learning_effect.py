@@ -31,7 +31,8 @@ def pretrained_success(policy_path: Path, task: str, n_episodes: int, seed: int)
 
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
+    from lerobot_sodp.finetune.evaluation import evaluate
+    from lerobot_sodp.finetune.run import build_run
 
     policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=["--device=cpu"])
     policy.pretrained_path = policy_path
@@ -43,9 +44,9 @@ def pretrained_success(policy_path: Path, task: str, n_episodes: int, seed: int)
             output_dir=Path(tmp) / "probe",
             seed=seed,
         )
-        trainer = Finetuner(cfg)
+        trainer = build_run(cfg)
         try:
-            return trainer.evaluate()["eval_success_rate"]
+            return evaluate(trainer)["eval_success_rate"]
         finally:
             trainer.close()
 

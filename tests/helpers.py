@@ -6,8 +6,13 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from lerobot_sodp.configuration_sodp import SODPConfig
+    from lerobot_sodp.finetune.config import FinetunePipelineConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -94,7 +99,7 @@ def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
     `no_op` never applied their regulariser."""
     import json
 
-    from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns
+    from lerobot_sodp.finetune.metrics import MetricsLog, per_task_metric_columns
 
     sys.path.insert(0, str(REPO_ROOT / "eval"))
     from reproduce_lib.steps import step_dir
@@ -123,7 +128,7 @@ def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
             written[s.name] = groups
         elif kind == "finetune_multi":
             tasks = list(s.meta["tasks"])
-            columns = per_task_columns(tasks)  # none for one task
+            columns = per_task_metric_columns(tasks)  # none for one task
             log = MetricsLog(folder / "out" / "metrics.csv", extra_columns=columns)
             for it in range(1, 4):
                 per_task = {f"eval_success_rate/{t}": it / 4 for t in tasks if columns}
@@ -138,3 +143,117 @@ def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
                             "eval_success_rate": it / 4, "reg_updates": reg_updates})  # fmt: skip
         (folder / "done.json").write_text(json.dumps({"name": s.name, "cmd": s.cmd, "wall_s": 60.0}))
     return written
+
+
+# ---- A pre-trained planner and fine-tune configs on the toy target env
+
+
+def build_pretrained_checkpoint(base: Path) -> Path:
+    """A 30-step lerobot-train SODP checkpoint (39-d state, 4-d action), built once per test session."""
+    ckpt = base / "pretrain" / "checkpoints" / "last" / "pretrained_model"
+    if not ckpt.exists():
+        data = base / "pretrain_data"
+        if not data.exists():
+            make_state_dataset(data, repo_id="local/ft")
+        out = run_cli(sodp_train_args("local/ft", data, base / "pretrain"))
+        assert out.returncode == 0, out.stderr[-3000:]
+    return ckpt
+
+
+def make_cfg(
+    ckpt: Path, out: Path, resume: bool = False, env_kwargs: dict | None = None, **ft
+) -> FinetunePipelineConfig:
+    """A toy-target fine-tune of `ckpt` into `out`: small, sync envs, one thread; `ft` overrides fields."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
+    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
+
+    policy = PreTrainedConfig.from_pretrained(ckpt, cli_overrides=["--device=cpu"])
+    policy.pretrained_path = ckpt
+    defaults = dict(
+        n_envs=4,
+        async_envs=False,
+        total_env_steps=10_000,
+        n_init_episodes=0,
+        minibatch_size=16,
+        update_epochs=2,
+        eval_freq=-1,
+        save_freq=0,
+        lr=1e-4,
+        torch_threads=1,
+        critic_warmup_iterations=0,
+        ddim_steps=None,  # the toy planner's own 10 steps (its tests' outcomes are tuned to them)
+        clip_eps_base=None,  # one clip range and no KL stop: the toy tests' steps are large on purpose
+        target_kl=None,
+    )
+    env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
+    return FinetunePipelineConfig(
+        env=env,
+        policy=policy,
+        finetune=FinetuneConfig(**{**defaults, **ft}),
+        output_dir=out,
+        seed=7,
+        resume=resume,
+    )
+
+
+# ---- SODP policy configs
+
+
+def make_config(**overrides) -> SODPConfig:
+    """A fresh SODP config on Meta-World's shapes (39-d state, 4-d action; `with_pointcloud` adds points)."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_sodp.configuration_sodp import SODPConfig
+    from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
+
+    feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(39,))}
+    if overrides.pop("with_pointcloud", False):
+        feats[OBS_POINTCLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(64, 3))
+    return SODPConfig(
+        device="cpu",
+        input_features=feats,
+        output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+        **overrides,
+    )
+
+
+# ---- DP3 zarr stores
+
+
+LENGTHS = (5, 3, 4)
+
+
+def make_store(path: Path, zarr_format: int, *, n_points=16, channels=6, state_dim=24, action_dim=26, seed=0):
+    """A DP3-layout store: data/{point_cloud,state,action,img}, meta/episode_ends (cumulative)."""
+    rng = np.random.default_rng(seed)
+    total = sum(LENGTHS)
+    arrays = {
+        "data/point_cloud": rng.normal(size=(total, n_points, channels)).astype(np.float32),
+        "data/state": rng.normal(size=(total, state_dim)).astype(np.float32),
+        "data/action": rng.uniform(-1, 1, size=(total, action_dim)).astype(np.float32),
+        "data/img": rng.integers(0, 255, size=(total, 8, 8, 3)).astype(
+            np.uint8
+        ),  # present in DP3, not converted
+        "meta/episode_ends": np.cumsum(LENGTHS).astype(np.int64),
+    }
+    write_store(path, zarr_format, arrays)
+    return arrays
+
+
+def write_store(path: Path, zarr_format: int, arrays: dict[str, np.ndarray]) -> None:
+    import zarr
+
+    root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
+    for key, value in arrays.items():
+        group, name = key.split("/")
+        # several chunks per array, as DP3 writes them (zarr needs sizes >= 1, also for empty arrays)
+        chunks = tuple(max(1, d) for d in (min(4, len(value)), *value.shape[1:]))
+        if zarr_format == 2:
+            from numcodecs import Blosc  # DP3's compressor
+
+            compressor = Blosc(cname="zstd", clevel=3, shuffle=Blosc.BITSHUFFLE)
+            root.require_group(group).create_array(name, data=value, chunks=chunks, compressors=compressor)
+        else:
+            root.require_group(group).create_array(name, data=value, chunks=chunks)

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 from helpers import make_state_dataset, run_cli
-from test_finetune_trainer import build_pretrained_checkpoint
 
 from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.progress import LineProgress
@@ -33,11 +32,6 @@ def assert_one_line_error(res, *needles: str) -> str:
     for needle in needles:
         assert needle in line, line
     return line
-
-
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory) -> Path:
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module")

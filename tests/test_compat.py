@@ -7,11 +7,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import make_state_dataset, run_cli
+from helpers import make_config, make_state_dataset, run_cli
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_policy
-from test_policy import make_config
 
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
 from lerobot_sodp.config_loading import load_policy_config, stored_config

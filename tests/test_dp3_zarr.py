@@ -5,46 +5,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from helpers import run_cli
+from helpers import LENGTHS, make_store, run_cli, write_store
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.constants import ACTION, NEXT_DONE, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.data.sources.validate import SourceError
 from lerobot_sodp.scripts.convert import ConvertConfig, convert
-
-LENGTHS = (5, 3, 4)
-
-
-def make_store(path: Path, zarr_format: int, *, n_points=16, channels=6, state_dim=24, action_dim=26, seed=0):
-    """A DP3-layout store: data/{point_cloud,state,action,img}, meta/episode_ends (cumulative)."""
-    rng = np.random.default_rng(seed)
-    total = sum(LENGTHS)
-    arrays = {
-        "data/point_cloud": rng.normal(size=(total, n_points, channels)).astype(np.float32),
-        "data/state": rng.normal(size=(total, state_dim)).astype(np.float32),
-        "data/action": rng.uniform(-1, 1, size=(total, action_dim)).astype(np.float32),
-        "data/img": rng.integers(0, 255, size=(total, 8, 8, 3)).astype(
-            np.uint8
-        ),  # present in DP3, not converted
-        "meta/episode_ends": np.cumsum(LENGTHS).astype(np.int64),
-    }
-    write_store(path, zarr_format, arrays)
-    return arrays
-
-
-def write_store(path: Path, zarr_format: int, arrays: dict[str, np.ndarray]) -> None:
-    root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
-    for key, value in arrays.items():
-        group, name = key.split("/")
-        # several chunks per array, as DP3 writes them (zarr needs sizes >= 1, also for empty arrays)
-        chunks = tuple(max(1, d) for d in (min(4, len(value)), *value.shape[1:]))
-        if zarr_format == 2:
-            from numcodecs import Blosc  # DP3's compressor
-
-            compressor = Blosc(cname="zstd", clevel=3, shuffle=Blosc.BITSHUFFLE)
-            root.require_group(group).create_array(name, data=value, chunks=chunks, compressors=compressor)
-        else:
-            root.require_group(group).create_array(name, data=value, chunks=chunks)
 
 
 def _convert(store: Path, root: Path, task: str = "hammer", **kwargs) -> Path:

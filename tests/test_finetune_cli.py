@@ -10,16 +10,10 @@ from pathlib import Path
 
 import pytest
 from helpers import VENV_BIN, run_cli
-from test_finetune_trainer import build_pretrained_checkpoint
 
 from lerobot_sodp.finetune import hub
 from lerobot_sodp.finetune.config import resolve_policy_path
 from lerobot_sodp.finetune.metrics import read_metrics
-
-
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory) -> Path:
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
 
 
 def _check_run(out: Path) -> list[dict]:

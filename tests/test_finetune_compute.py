@@ -6,15 +6,19 @@ import math
 
 import pytest
 import torch
-from test_finetune_trainer import build_pretrained_checkpoint, make_cfg
+from helpers import make_cfg
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.chain import rollout_pairs
+from lerobot_sodp.finetune.advantages import compute_advantages
 from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir
 from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.finetune.precision import has_native_bf16, resolve_precision
-from lerobot_sodp.finetune.trainer import Finetuner
+from lerobot_sodp.finetune.rollout import rollout
+from lerobot_sodp.finetune.run import FinetuneRun, build_run
+from lerobot_sodp.finetune.storage import RolloutPairs
+from lerobot_sodp.finetune.trainer import train
+from lerobot_sodp.finetune.update import update
 
 # bf16 against fp32 on the same pairs: bounds on the per-dimension log-ratio error, above what the real
 # planner measured (eval/README.md, "Fine-tune precision", where it is set against each step's clip range).
@@ -22,18 +26,13 @@ BF16_LOG_RATIO_MAX = 0.02
 BF16_LOG_RATIO_MEAN = 0.003
 
 
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory):
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
-
-
-def _all_pairs(trainer: Finetuner):
+def _all_pairs(trainer: FinetuneRun):
     """The last rollout per chunk (obs, chains, old log-probs) and as every (chunk, fine-tuned step) pair."""
     st = trainer.storage
     obs = {k: v.flatten(0, 1) for k, v in st.obs.items()}
-    p = rollout_pairs(st, trainer.chain.ft_indices)
+    p = RolloutPairs(st, trainer.chain.ft_indices).all()
     old = st.log_probs.flatten(0, 1)
-    return obs, st.chains.flatten(0, 1), old, p["chunk"], p["step"], p["obs"], p["x_t"], p["x_next"]
+    return obs, st.chains.flatten(0, 1), old, p.chunk, p.step, p.obs, p.x_t, p.x_next
 
 
 def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretrained, tmp_path):
@@ -41,9 +40,9 @@ def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretra
     cfg = make_cfg(
         pretrained, tmp_path / "run", reg="none", clip_eps=0.05, clip_eps_base=0.01, precision="fp32"
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        trainer.rollout()
+        rollout(trainer)
         obs, chains, old, chunk, k, pair_obs, x_t, x_next = _all_pairs(trainer)
         adv = torch.randn(old.shape[0])
         with torch.no_grad():  # a moved policy, so that some ratios are clipped and the check has teeth
@@ -74,11 +73,11 @@ def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretra
 def test_minibatch_size_counts_pairs(pretrained, tmp_path):
     steps = {}
     for size in (8, 40):
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / f"m{size}", reg="none", minibatch_size=size))
+        trainer = build_run(make_cfg(pretrained, tmp_path / f"m{size}", reg="none", minibatch_size=size))
         try:
-            trainer.rollout()
-            adv, ret, _ = trainer.advantages(trainer.storage)
-            steps[size] = trainer.update(trainer.storage, adv, ret)["updates"]
+            rollout(trainer)
+            adv, ret, _ = compute_advantages(trainer, trainer.storage)
+            steps[size] = update(trainer, trainer.storage, adv, ret)["updates"]
             pairs = trainer.storage.log_probs.numel()
         finally:
             trainer.close()
@@ -87,18 +86,18 @@ def test_minibatch_size_counts_pairs(pretrained, tmp_path):
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, precision):
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="bc", precision=precision))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="bc", precision=precision))
     seen = set()
     hook = trainer.policy.model.denoiser.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
     try:
-        trainer.rollout()
+        rollout(trainer)
         st = trainer.storage
         trainer.target.add_episode(
             trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
         )
         rollout_dtypes, seen = set(seen), set()
-        adv, ret, _ = trainer.advantages(st)
-        trainer.update(st, adv, ret)
+        adv, ret, _ = compute_advantages(trainer, st)
+        update(trainer, st, adv, ret)
         expected = {torch.bfloat16 if precision == "bf16" else torch.float32}
         assert seen == expected  # PPO and BC alike
         assert rollout_dtypes == {torch.float32}  # the sampler runs fp32 whatever the update's precision
@@ -115,10 +114,10 @@ def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, p
 def test_bf16_log_ratios_stay_within_the_measured_error_of_fp32(pretrained, tmp_path):
     runs = {}
     for precision in ("fp32", "bf16"):
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / precision, reg="none", precision=precision))
+        trainer = build_run(make_cfg(pretrained, tmp_path / precision, reg="none", precision=precision))
         try:
             torch.manual_seed(3)
-            trainer.rollout()
+            rollout(trainer)
             runs[precision] = (trainer, _all_pairs(trainer))
         finally:
             trainer.close()
@@ -150,7 +149,7 @@ def test_precision_auto_follows_the_hardware():
 
 
 def test_the_fine_tuner_flushes_denormals(pretrained, tmp_path):
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run"))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run"))
     try:
         tiny = torch.tensor([1e-40], dtype=torch.float32)  # a subnormal fp32 number
         assert (tiny * 1.0).item() == 0.0
@@ -162,12 +161,12 @@ def test_the_fine_tuner_flushes_denormals(pretrained, tmp_path):
 def test_target_kl_stops_the_update_at_the_first_minibatch_beyond_it(pretrained, tmp_path):
     rows = {}
     for target_kl in (None, 1e-6):
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / f"kl{target_kl}", reg="none", lr=3e-2,
+        trainer = build_run(make_cfg(pretrained, tmp_path / f"kl{target_kl}", reg="none", lr=3e-2,
                                      update_epochs=4, target_kl=target_kl))  # fmt: skip
         try:
-            trainer.rollout()
-            adv, ret, _ = trainer.advantages(trainer.storage)
-            rows[target_kl] = trainer.update(trainer.storage, adv, ret)
+            rollout(trainer)
+            adv, ret, _ = compute_advantages(trainer, trainer.storage)
+            rows[target_kl] = update(trainer, trainer.storage, adv, ret)
             planned = 4 * math.ceil(trainer.storage.log_probs.numel() / 16)
         finally:
             trainer.close()
@@ -180,12 +179,12 @@ def test_target_kl_stops_the_update_at_the_first_minibatch_beyond_it(pretrained,
 def test_ddim_steps_sets_the_chain_length_the_log_and_the_saved_planner(pretrained, tmp_path, caplog):
     for ddim, states in ((3, 4), (None, 11)):  # None: the planner's own 10 steps
         out = tmp_path / f"d{ddim}"
-        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.trainer"):
-            trainer = Finetuner(make_cfg(pretrained, out, reg="none", ddim_steps=ddim, total_env_steps=16,
+        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune"):
+            trainer = build_run(make_cfg(pretrained, out, reg="none", ddim_steps=ddim, total_env_steps=16,
                                          eval_freq=0, n_eval_episodes=1))  # fmt: skip
         try:
             assert trainer.chain.num_steps == states - 1 and len(trainer.chain.ft_indices) == states - 1
-            trainer.run()
+            train(trainer)
             assert trainer.storage.chains.shape[2] == states
         finally:
             trainer.close()
@@ -201,11 +200,11 @@ def test_noise_clip_bounds_every_sampled_step(pretrained, tmp_path):
     shares = {}
     for clip in (None, 0.5):
         # fp32: the mean recomputed here is then exactly the sampler's
-        trainer = Finetuner(
+        trainer = build_run(
             make_cfg(pretrained, tmp_path / f"c{clip}", reg="none", noise_clip=clip, precision="fp32")
         )
         try:
-            trainer.rollout()
+            rollout(trainer)
             _, _, _, chunk, k, pair_obs, x_t, x_next = _all_pairs(trainer)
             model, cfg = trainer.policy.model, trainer.policy.config
             t, t_prev = trainer.chain.step_t[k], trainer.chain.step_t_prev[k]
@@ -229,10 +228,10 @@ def test_logprob_min_floors_each_dimension(pretrained, tmp_path):
     assert floored.item() == pytest.approx(-0.5 * math.log(2 * math.pi) - 2.0)
     stored = {}
     for floor in (None, -0.5):  # -0.5 binds on most dims of the toy planner's steps
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / f"f{floor}", reg="none", logprob_min=floor))
+        trainer = build_run(make_cfg(pretrained, tmp_path / f"f{floor}", reg="none", logprob_min=floor))
         try:
             torch.manual_seed(0)
-            trainer.rollout()
+            rollout(trainer)
             st = trainer.storage
             stored[floor] = (st.log_probs.clone(), st.chains.clone(), 1 / trainer.log_prob_scale)
         finally:
@@ -250,11 +249,11 @@ def test_seeding_counts_inside_the_budget_and_fits_the_critic(pretrained, tmp_pa
         out = tmp_path / reg
         cfg = make_cfg(pretrained, out, reg=reg, n_envs=4, n_init_episodes=2, max_init_episodes=100,
                        total_env_steps=64, env_kwargs={"success_distance": 0.0})  # fmt: skip
-        trainer = Finetuner(cfg)
+        trainer = build_run(cfg)
         try:
             critic = [p.detach().clone() for p in trainer.critic_params]
             planner = [p.detach().clone() for p in trainer.planner_params]
-            trainer.run()
+            train(trainer)
             finals[reg] = trainer.counters
             if reg == "bc":  # seeding only, yet the critic learned from those rollouts
                 assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.critic_params, strict=True))
@@ -299,10 +298,10 @@ def test_the_final_evaluation_runs_final_eval_episodes_and_says_so(pretrained, t
     out = tmp_path / "run"
     cfg = make_cfg(pretrained, out, reg="none", total_env_steps=64, eval_freq=1, n_eval_episodes=1,
                    final_eval_episodes=3)  # fmt: skip
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.trainer"):
-            trainer.run()
+        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune"):
+            train(trainer)
     finally:
         trainer.close()
     rows = read_metrics(out / "metrics.csv")

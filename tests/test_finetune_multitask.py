@@ -6,24 +6,19 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import run_cli
-from test_finetune_trainer import build_pretrained_checkpoint, make_cfg
+from helpers import make_cfg, run_cli
 
 from lerobot_sodp.constants import OBS_STATE
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
-from lerobot_sodp.finetune.advantages import ReturnScaler, whiten
+from lerobot_sodp.finetune.advantages import ReturnScaler, TaskReturnScalers, whiten, whiten_per_task
 from lerobot_sodp.finetune.buffers import TargetBuffer, TaskTargetBuffers
 from lerobot_sodp.finetune.checkpoint import FINETUNE_CONFIG
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.tasks import TaskReturnScalers, assign_tasks, task_columns, whiten_per_task
-from lerobot_sodp.finetune.trainer import Finetuner
+from lerobot_sodp.finetune.run import build_run
+from lerobot_sodp.finetune.tasks import assign_tasks, envs_by_task
+from lerobot_sodp.finetune.trainer import iterate, train
 
 TWO_TOY_TASKS = "near@0.5,far@-0.5"
-
-
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory):
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
 
 
 # ---------------------------------------------------------------- pure parts, hand-made numbers
@@ -33,7 +28,7 @@ def test_tasks_are_spread_round_robin_over_the_env_workers():
     assert {t: env_tasks.count(t) for t in "abc"} == {"a": 3, "b": 3, "c": 2}
     # pipelined env groups take contiguous halves: each half still runs every task
     assert set(env_tasks[:4]) == set(env_tasks[4:]) == {"a", "b", "c"}
-    assert {t: cols.tolist() for t, cols in task_columns(env_tasks).items()} == {
+    assert {t: cols.tolist() for t, cols in envs_by_task(env_tasks).items()} == {
         "a": [0, 3, 6], "b": [1, 4, 7], "c": [2, 5],
     }  # fmt: skip
     with pytest.raises(ValueError, match=r"n_envs=2 must be >= the number of tasks \(3"):
@@ -85,7 +80,7 @@ def test_per_task_target_buffers_round_trip_and_read_a_one_task_checkpoint():
 def test_advantages_are_standardised_within_each_task():
     gen = torch.Generator().manual_seed(0)
     env_tasks = ["big", "small", "big", "small"]
-    columns = task_columns(env_tasks)
+    columns = envs_by_task(env_tasks)
     x = torch.randn(6, 4, generator=gen)
     x[:, [0, 2]] = 100.0 + 10.0 * x[:, [0, 2]]  # one task's advantages are ~100 times the other's
     out = whiten_per_task(x, columns)
@@ -95,12 +90,12 @@ def test_advantages_are_standardised_within_each_task():
     # a shared standardisation would give every step of the small task the same sign
     assert bool((whiten(x)[:, [1, 3]] < 0).all()) and not bool((out[:, [1, 3]] < 0).all())
     # one task: exactly the single-task standardisation
-    assert torch.allclose(whiten_per_task(x, task_columns(["t"] * 4)), whiten(x))
+    assert torch.allclose(whiten_per_task(x, envs_by_task(["t"] * 4)), whiten(x))
 
 
 def test_each_task_gets_its_own_running_reward_scale():
     env_tasks = ["big", "small"]
-    columns = task_columns(env_tasks)
+    columns = envs_by_task(env_tasks)
     rewards = torch.tensor([[10.0, 0.1], [20.0, 0.2], [30.0, 0.1], [10.0, 0.3]])
     ends = torch.tensor([[False, False], [True, True], [False, False], [True, True]])
     scalers = TaskReturnScalers(env_tasks, gamma=0.9)
@@ -131,13 +126,14 @@ def test_two_task_finetune_runs_each_task_on_its_envs_and_logs_per_task(pretrain
         n_eval_episodes=2,
         env_kwargs={"task": TWO_TOY_TASKS, "success_distance": 1.2},
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
         assert trainer.env_tasks == ["near@0.5", "far@-0.5", "near@0.5", "far@-0.5"]
-        (vec,) = trainer.train_env.groups  # sync envs: the env objects are here
+        (group,) = trainer.train_env.groups  # sync envs: the env objects are here
+        vec = group.vec
         targets = [float(env.unwrapped.target[0]) for env in vec.envs]
         assert targets == [0.5, -0.5, 0.5, -0.5]
-        trainer.run()
+        train(trainer)
         sizes = trainer.target.sizes()
         assert set(sizes) == {"near@0.5", "far@-0.5"} and all(n > 0 for n in sizes.values())
         # evaluation: n_envs // n_tasks = 2 envs per task (n_eval_episodes=2), the tasks interleaved
@@ -145,9 +141,9 @@ def test_two_task_finetune_runs_each_task_on_its_envs_and_logs_per_task(pretrain
     finally:
         trainer.close()
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
-    train = [r for r in rows if r["phase"] == "train"]
-    assert train
-    for r in train:
+    train_rows = [r for r in rows if r["phase"] == "train"]
+    assert train_rows
+    for r in train_rows:
         assert r["success_rate/near@0.5"] != "" and r["success_rate/far@-0.5"] != ""
         assert int(r["target_buffer_size/near@0.5"]) + int(r["target_buffer_size/far@-0.5"]) == int(
             r["target_buffer_size"]
@@ -165,25 +161,25 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
         save_freq=1,
         env_kwargs={"task": TWO_TOY_TASKS, "success_distance": 1.2},
     )
-    full = Finetuner(make_cfg(pretrained, tmp_path / "full", total_env_steps=96, **common))
+    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=96, **common))
     try:
-        full.run()
+        train(full)
     finally:
         full.close()
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
     stop_at = int([r for r in rows if r["phase"] == "train"][0]["env_steps"])
-    part = Finetuner(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
+    part = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
     try:
-        part.run()
+        train(part)
         sizes = part.target.sizes()
         stds = {t: s.std for t, s in part.return_scaler.scalers.items()}
     finally:
         part.close()
-    resumed = Finetuner(make_cfg(pretrained, tmp_path / "part", total_env_steps=96, resume=True, **common))
+    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=96, resume=True, **common))
     try:
         assert resumed.target.sizes() == sizes
         assert {t: s.std for t, s in resumed.return_scaler.scalers.items()} == stds
-        resumed.run()
+        train(resumed)
     finally:
         resumed.close()
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
@@ -205,9 +201,9 @@ def test_seeding_counts_episodes_per_task_and_waits_for_every_tasks_first_succes
         max_init_episodes=4,
         env_kwargs={"task": "near@0.5,never@50", "success_distance": 1.2},
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        phases = [trainer.iterate()["phase"] for _ in range(5)]
+        phases = [iterate(trainer)["phase"] for _ in range(5)]
         assert phases == ["seed", "seed", "seed", "seed", "train"]
         assert trainer.counters.seed_episodes == 8
         assert trainer.target.sizes()["never@50"] == 0 and trainer.target.sizes()["near@0.5"] > 0
@@ -228,12 +224,13 @@ def test_multi_task_config_is_refused_when_a_task_would_get_no_env(pretrained, t
 def test_two_task_metaworld_checkpoint_is_scored_on_both_tasks_by_lerobot_eval(pretrained, tmp_path):
     cfg = make_cfg(pretrained, tmp_path / "ft", n_envs=2, total_env_steps=60, eval_freq=-1)
     cfg.env = MetaworldStateEnvConfig(task="reach-v3,drawer-close-v3", episode_length=30)
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
         assert trainer.env_tasks == ["reach-v3", "drawer-close-v3"]
-        (vec,) = trainer.train_env.groups
+        (group,) = trainer.train_env.groups
+        vec = group.vec
         assert [env.unwrapped.task for env in vec.envs] == ["reach-v3", "drawer-close-v3"]
-        ckpt = trainer.run()
+        ckpt = train(trainer)
     finally:
         trainer.close()
     res = run_cli(

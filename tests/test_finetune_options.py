@@ -7,28 +7,28 @@ import math
 
 import pytest
 import torch
-from test_finetune_trainer import build_pretrained_checkpoint, make_cfg
+from helpers import make_cfg
 from torch import nn
 
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.trainer import Finetuner
-
-
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory):
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
+from lerobot_sodp.finetune.advantages import compute_advantages, critic_values
+from lerobot_sodp.finetune.evaluation import evaluate
+from lerobot_sodp.finetune.rollout import rollout
+from lerobot_sodp.finetune.run import FinetuneRun, build_run
+from lerobot_sodp.finetune.trainer import add_successes, iterate
+from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss, update
 
 
 @contextlib.contextmanager
 def finetuner(pretrained, out, **ft):
-    trainer = Finetuner(make_cfg(pretrained, out, **ft))
+    trainer = build_run(make_cfg(pretrained, out, **ft))
     try:
         yield trainer
     finally:
         trainer.close()
 
 
-def _fill_target(trainer: Finetuner) -> None:
+def _fill_target(trainer: FinetuneRun) -> None:
     """Env 0's chunks of the last rollout join the target buffer, so that BC has data."""
     st = trainer.storage
     trainer.target.add_episode(trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1])
@@ -38,9 +38,9 @@ def _norm(params) -> float:
     return float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
 
 
-def _env0_losses(trainer: Finetuner) -> tuple[torch.Tensor, torch.Tensor]:
+def _env0_losses(trainer: FinetuneRun) -> tuple[torch.Tensor, torch.Tensor]:
     """The PPO loss and the critic's loss on env 0's chunks of the last rollout, as the update forms them."""
-    adv, ret, _ = trainer.advantages(trainer.storage)
+    adv, ret, _ = compute_advantages(trainer, trainer.storage)
     st = trainer.storage
     obs = {k: v[:, 0] for k, v in st.obs.items()}
     new = trainer.chain.log_probs(obs, st.chains[:, 0])
@@ -49,12 +49,12 @@ def _env0_losses(trainer: Finetuner) -> tuple[torch.Tensor, torch.Tensor]:
     return ppo, (trainer.critic(feats) - ret[:, 0]).pow(2).mean()
 
 
-def _next_state_values(trainer: Finetuner, values: torch.Tensor) -> torch.Tensor:
+def _next_state_values(trainer: FinetuneRun, values: torch.Tensor) -> torch.Tensor:
     """V of the state each chunk led to, for a rollout of one truncated episode per env: V(obs[t+1]) inside
     it, V(its last window) after the last chunk."""
     st = trainer.storage
     assert st.truncated[-1].all() and not st.truncated[:-1].any() and not st.terminated.any()
-    return torch.cat([values[1:], trainer._values(st.final_obs)[-1:]])
+    return torch.cat([values[1:], critic_values(trainer, st.final_obs)[-1:]])
 
 
 def test_bc_weight_weighs_the_regulariser_in_the_planner_loss(pretrained, tmp_path):
@@ -62,10 +62,10 @@ def test_bc_weight_weighs_the_regulariser_in_the_planner_loss(pretrained, tmp_pa
     for weight in (0.25, 4.0):
         with finetuner(pretrained, tmp_path / f"w{weight}", reg="bc", bc_weight=weight, update_epochs=1,
                        precision="fp32") as trainer:  # fmt: skip
-            trainer.rollout()
+            rollout(trainer)
             _fill_target(trainer)
-            adv, ret, _ = trainer.advantages(trainer.storage)
-            stats = trainer.update(trainer.storage, adv, ret)
+            adv, ret, _ = compute_advantages(trainer, trainer.storage)
+            stats = update(trainer, trainer.storage, adv, ret)
         assert stats["reg_updates"] > 0 and stats["loss_reg"] > 0
         expected = stats["loss_ppo"] + weight * stats["loss_reg"]
         assert stats["loss_total"] == pytest.approx(expected, rel=1e-5, abs=1e-7)
@@ -80,13 +80,13 @@ def test_logprob_reduction_takes_the_ratio_over_the_mean_or_the_sum_of_the_dims(
     for reduction in ("mean", "sum"):
         with finetuner(pretrained, tmp_path / reduction, reg="none", logprob_reduction=reduction,
                        update_epochs=1, minibatch_size=10_000, precision="fp32") as trainer:  # fmt: skip
-            trainer.rollout()
+            rollout(trainer)
             torch.manual_seed(0)
             with torch.no_grad():
                 for p in trainer.policy.model.parameters():
                     p.add_(0.02 * torch.randn_like(p))
-            adv, ret, _ = trainer.advantages(trainer.storage)
-            stats = trainer.update(trainer.storage, adv, ret)  # one minibatch: its ratios are pre-step
+            adv, ret, _ = compute_advantages(trainer, trainer.storage)
+            stats = update(trainer, trainer.storage, adv, ret)  # one minibatch: its ratios are pre-step
             runs[reduction] = (stats, trainer.chain.log_prob_dims, trainer.storage.chains.clone())
     (mean, dims, chains), (summed, _, same_chains) = runs["mean"], runs["sum"]
     assert torch.equal(chains, same_chains) and dims == 16  # the executed 4 steps x 4 action dims
@@ -100,12 +100,12 @@ def test_reg_batch_size_is_the_chunks_of_a_bc_batch(pretrained, tmp_path, reg_ba
     """BC's denoiser call takes reg_batch_size chunks; unset, a PPO minibatch's 40 pairs / 10 steps."""
     with finetuner(pretrained, tmp_path / "run", reg="bc", reg_batch_size=reg_batch_size,
                    minibatch_size=40) as trainer:  # fmt: skip
-        trainer.rollout()
+        rollout(trainer)
         _fill_target(trainer)
         seen = []
         hook = trainer.policy.model.denoiser.register_forward_hook(lambda _m, args, _o: seen.append(args[0]))
         try:
-            loss = trainer.regulariser({}, None, None)
+            loss = regulariser_loss(trainer, None)
         finally:
             hook.remove()
     assert loss.item() > 0
@@ -116,10 +116,10 @@ def test_target_size_caps_the_target_buffer_at_its_newest_pairs(pretrained, tmp_
     """Four successful 2-chunk episodes (8 pairs): a buffer of 3 keeps the 3 newest, one of 100 all."""
     for size in (3, 100):
         with finetuner(pretrained, tmp_path / f"s{size}", reg="bc", target_size=size) as trainer:
-            trainer.rollout()
+            rollout(trainer)
             st = trainer.storage
             st.chunk_success[:] = True
-            trainer.add_successes(st)  # env by env: env 3's episode is the last one added
+            add_successes(trainer, st)  # env by env: env 3's episode is the last one added
             buffer = trainer.target.buffers["toy"]
             assert buffer.capacity == size and len(trainer.target) == min(size, 8)
             if size == 3:
@@ -139,7 +139,7 @@ def test_update_threads_sets_the_threads_of_the_update_phase_only(pretrained, tm
                 lambda *_, seen=seen: seen[torch.is_grad_enabled()].add(torch.get_num_threads())
             )
             try:
-                row = trainer.iterate()
+                row = iterate(trainer)
             finally:
                 hook.remove()
             assert row["updates"] > 0
@@ -152,8 +152,8 @@ def test_max_grad_norm_clips_the_planner_and_the_critic_gradients(pretrained, tm
     for max_norm in (1e-3, 1e-2):
         with finetuner(pretrained, tmp_path / f"n{max_norm}", max_grad_norm=max_norm,
                        precision="fp32") as trainer:  # fmt: skip
-            trainer.rollout()
-            norms = trainer._apply(*_env0_losses(trainer))
+            rollout(trainer)
+            norms = apply_gradients(trainer, *_env0_losses(trainer))
             for name, params in (("planner", trainer.planner_params), ("critic", trainer.critic_params)):
                 assert norms[f"{name}_grad_norm"] > 2 * max_norm  # the clip binds
                 assert _norm(params) == pytest.approx(max_norm, rel=1e-3)
@@ -168,9 +168,9 @@ def test_max_env_restarts_bounds_the_restarts_of_crashed_workers(pretrained, tmp
                        env_kwargs={"crash_at_step": 6, "crash_marker": str(marker)}) as trainer:  # fmt: skip
             if limit == 0:
                 with pytest.raises(RuntimeError, match=r"failed 1 times \(--finetune.max_env_restarts=0\)"):
-                    trainer.rollout()
+                    rollout(trainer)
             else:
-                episodes = trainer.rollout()
+                episodes = rollout(trainer)
                 assert len(episodes) == 2 and int(trainer.storage.env_steps.sum()) == 16
             assert marker.exists() and trainer.counters.env_restarts == 1
 
@@ -180,7 +180,7 @@ def test_n_eval_envs_sets_the_evaluation_envs(pretrained, tmp_path, n_eval_envs,
     """Unset: min(n_envs=4, n_eval_episodes=2) envs; set: that many, still scoring n_eval_episodes."""
     with finetuner(pretrained, tmp_path / "run", reg="none", n_eval_episodes=2,
                    n_eval_envs=n_eval_envs) as trainer:  # fmt: skip
-        result = trainer.evaluate()
+        result = evaluate(trainer)
         assert trainer.eval_env.num_envs == envs and len(trainer.eval_env_tasks) == envs
     assert result["eval_episodes"] == 2 and 0.0 <= result["eval_success_rate"] <= 1.0
 
@@ -192,10 +192,10 @@ def test_critic_lr_is_the_step_of_the_critic_optimizer(pretrained, tmp_path):
         with finetuner(pretrained, tmp_path / f"lr{critic_lr}", reg="none", critic_lr=critic_lr) as trainer:
             assert [g["lr"] for g in trainer.optimizers["critic"].param_groups] == [critic_lr]
             assert [g["lr"] for g in trainer.optimizers["planner"].param_groups] == [1e-4]
-            trainer.rollout()
+            rollout(trainer)
             before = [p.detach().clone() for p in trainer.critic_params]
             _, critic_loss = _env0_losses(trainer)
-            assert trainer._apply(None, critic_loss) is not None
+            assert apply_gradients(trainer, None, critic_loss) is not None
             moves = torch.cat([(p - b).abs().flatten() for p, b in zip(trainer.critic_params, before)])
         assert moves.max().item() == pytest.approx(critic_lr, rel=1e-3)
         assert moves.max().item() <= critic_lr * (1 + 1e-5)
@@ -213,8 +213,8 @@ def test_critic_hidden_dim_is_the_width_of_the_critic(pretrained, tmp_path):
             assert sum(p.numel() for p in trainer.optimizers["critic"].param_groups[0]["params"]) == sum(
                 p.numel() for p in trainer.critic.parameters()
             )
-            trainer.rollout()
-            _, _, values = trainer.advantages(trainer.storage)
+            rollout(trainer)
+            _, _, values = compute_advantages(trainer, trainer.storage)
             assert values.shape == trainer.storage.rewards.shape
 
 
@@ -224,8 +224,8 @@ def test_gae_lambda_sets_the_returns_the_critic_fits(pretrained, tmp_path):
     for lam in (0.0, 1.0):
         with finetuner(pretrained, tmp_path / f"l{lam}", reg="none", gae_lambda=lam,
                        running_reward_scale=False, env_kwargs={"episode_length": 16}) as trainer:  # fmt: skip
-            trainer.rollout()
-            _, ret, values = trainer.advantages(trainer.storage)
+            rollout(trainer)
+            _, ret, values = compute_advantages(trainer, trainer.storage)
             rewards, gamma = trainer.storage.rewards, trainer.ft.gamma
             nxt = _next_state_values(trainer, values)
         one_step = rewards + gamma * nxt
@@ -241,8 +241,8 @@ def test_reward_scale_multiplies_the_chunk_reward(pretrained, tmp_path, reward_s
     """lambda=0 and no running scale: the critic's target is reward_scale * r + gamma V(s')."""
     with finetuner(pretrained, tmp_path / "run", reg="none", reward_scale=reward_scale, gae_lambda=0.0,
                    running_reward_scale=False) as trainer:  # fmt: skip
-        trainer.rollout()
-        _, ret, values = trainer.advantages(trainer.storage)
+        rollout(trainer)
+        _, ret, values = compute_advantages(trainer, trainer.storage)
         rewards = trainer.storage.rewards
         target = ret - trainer.ft.gamma * _next_state_values(trainer, values)
     assert rewards.abs().min() > 0.1  # the toy env's reward is minus a distance: never near 0
@@ -258,8 +258,8 @@ def test_reward_scale_acts_with_the_running_scale_too(pretrained, tmp_path):
             pretrained, tmp_path / f"s{scale}", reg="none", reward_scale=scale, gae_lambda=0.0
         ) as trainer:
             assert trainer.ft.running_reward_scale
-            trainer.rollout()
-            _, ret, values = trainer.advantages(trainer.storage)
+            rollout(trainer)
+            _, ret, values = compute_advantages(trainer, trainer.storage)
             rewards[scale] = trainer.storage.rewards.clone()
             targets[scale] = ret - trainer.ft.gamma * _next_state_values(trainer, values)
     assert torch.equal(rewards[1.0], rewards[3.0])  # same seed: the same rollout

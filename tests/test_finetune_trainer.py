@@ -3,71 +3,26 @@
 import copy
 import math
 import os
-from pathlib import Path
 
 import pytest
 import torch
-from helpers import make_state_dataset, run_cli, sodp_train_args
-from lerobot.configs.policies import PreTrainedConfig
+from helpers import make_cfg
 
-from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
 from lerobot_sodp.finetune import objectives as obj
+from lerobot_sodp.finetune.advantages import compute_advantages
 from lerobot_sodp.finetune.buffers import episode_segments
-from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig, PretrainDatasetConfig
+from lerobot_sodp.finetune.checkpoint import save_run
+from lerobot_sodp.finetune.config import PretrainDatasetConfig
+from lerobot_sodp.finetune.evaluation import evaluate
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.trainer import Finetuner
+from lerobot_sodp.finetune.rollout import rollout
+from lerobot_sodp.finetune.run import FinetuneRun, build_run
+from lerobot_sodp.finetune.storage import PairBatch
+from lerobot_sodp.finetune.trainer import add_successes, iterate, seeding_due, train
+from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss, update
 
 
-def build_pretrained_checkpoint(base: Path) -> Path:
-    """A 30-step lerobot-train SODP checkpoint (39-d state, 4-d action), built once per test session."""
-    ckpt = base / "pretrain" / "checkpoints" / "last" / "pretrained_model"
-    if not ckpt.exists():
-        data = base / "pretrain_data"
-        if not data.exists():
-            make_state_dataset(data, repo_id="local/ft")
-        out = run_cli(sodp_train_args("local/ft", data, base / "pretrain"))
-        assert out.returncode == 0, out.stderr[-3000:]
-    return ckpt
-
-
-@pytest.fixture(scope="session")
-def pretrained(tmp_path_factory) -> Path:
-    return build_pretrained_checkpoint(tmp_path_factory.getbasetemp())
-
-
-def make_cfg(
-    ckpt: Path, out: Path, resume: bool = False, env_kwargs: dict | None = None, **ft
-) -> FinetunePipelineConfig:
-    policy = PreTrainedConfig.from_pretrained(ckpt, cli_overrides=["--device=cpu"])
-    policy.pretrained_path = ckpt
-    defaults = dict(
-        n_envs=4,
-        async_envs=False,
-        total_env_steps=10_000,
-        n_init_episodes=0,
-        minibatch_size=16,
-        update_epochs=2,
-        eval_freq=-1,
-        save_freq=0,
-        lr=1e-4,
-        torch_threads=1,
-        critic_warmup_iterations=0,
-        ddim_steps=None,  # the toy planner's own 10 steps (its tests' outcomes are tuned to them)
-        clip_eps_base=None,  # one clip range and no KL stop: the toy tests' steps are large on purpose
-        target_kl=None,
-    )
-    env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
-    return FinetunePipelineConfig(
-        env=env,
-        policy=policy,
-        finetune=FinetuneConfig(**{**defaults, **ft}),
-        output_dir=out,
-        seed=7,
-        resume=resume,
-    )
-
-
-def _grads(trainer: Finetuner, loss: torch.Tensor) -> torch.Tensor:
+def _grads(trainer: FinetuneRun, loss: torch.Tensor) -> torch.Tensor:
     trainer.optimizers["planner"].zero_grad(set_to_none=True)
     loss.backward()
     return torch.cat(
@@ -83,9 +38,9 @@ def test_toy_env_mean_reward_rises_with_bc(pretrained, tmp_path):
         pretrained, tmp_path / "run", reg="bc", n_envs=8, n_steps=4, lr=3e-4, clip_eps=0.2, update_epochs=4,
         n_init_episodes=8, env_kwargs={"episode_length": 16, "success_distance": 0.6},
     )  # fmt: skip
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        rows = [trainer.iterate() for _ in range(9)]
+        rows = [iterate(trainer) for _ in range(9)]
     finally:
         trainer.close()
     train = [r["mean_chunk_reward"] for r in rows if r["phase"] == "train"]
@@ -103,33 +58,33 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         n_envs=8,
         env_kwargs={"success_distance": 0.5},
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        row = trainer.iterate()
+        row = iterate(trainer)
         segs = episode_segments(trainer.storage.dones, trainer.storage.chunk_success)
         expected = sum(stop - start for _, start, stop, success, _ in segs if success)
         # seeding env steps are part of the budget, and said apart
         assert row["phase"] == "seed" and row["env_steps"] == row["seed_env_steps"] > 0
         assert any(s[3] for s in segs) and not all(s[3] for s in segs), "need a mix of outcomes"
         assert len(trainer.target) == expected
-        while trainer._seeding():
-            trainer.iterate()
+        while seeding_due(trainer):
+            iterate(trainer)
         assert trainer.counters.seed_episodes >= 6
-        assert trainer.iterate()["phase"] == "train"
+        assert iterate(trainer)["phase"] == "train"
     finally:
         trainer.close()
 
 
 def test_nan_loss_skips_the_update_and_never_reaches_a_checkpoint(pretrained, tmp_path):
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="none"))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
     try:
-        trainer.rollout()
+        rollout(trainer)
         before = [p.detach().clone() for p in trainer.policy.model.parameters()]
         adv = torch.full_like(trainer.storage.rewards, float("nan"))
-        stats = trainer.update(trainer.storage, adv, returns=torch.zeros_like(adv))
+        stats = update(trainer, trainer.storage, adv, returns=torch.zeros_like(adv))
         assert stats["updates"] == 0 and stats["skipped_updates"] > 0
         assert all(torch.equal(a, b) for a, b in zip(before, trainer.policy.model.parameters()))
-        path = trainer.save()
+        path = save_run(trainer)
         from safetensors.torch import load_file
 
         weights = load_file(path / "pretrained_model" / "model.safetensors")
@@ -138,7 +93,7 @@ def test_nan_loss_skips_the_update_and_never_reaches_a_checkpoint(pretrained, tm
         with torch.no_grad():
             next(trainer.policy.model.parameters()).view(-1)[0] = float("nan")
         with pytest.raises(RuntimeError, match="NaN"):
-            trainer.save()
+            save_run(trainer)
     finally:
         trainer.close()
 
@@ -150,10 +105,9 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
         extra["pretrain_dataset"] = PretrainDatasetConfig(
             repo_id="local/ft", root=str(pretrained.parents[3] / "pretrain_data")
         )
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg=reg, **extra))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg=reg, **extra))
     try:
-        assert trainer.regulariser.__self__ is trainer
-        trainer.rollout()
+        rollout(trainer)
         st = trainer.storage
         if reg == "bc":
             trainer.target.add_episode(
@@ -178,28 +132,29 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
             ).mean()
 
         g_none = _grads(trainer, ppo())
-        reg_loss = trainer.regulariser(pair_obs, x_t, k)
+        batch = PairBatch(chunk=chunk, step=k, obs=pair_obs, x_t=x_t, x_next=None, old_log_probs=None)
+        reg_loss = regulariser_loss(trainer, batch)
         assert reg_loss is not None and math.isfinite(reg_loss.item()) and reg_loss.item() > 0
         g_reg = _grads(trainer, ppo() + reg_loss)
         assert not torch.allclose(g_none, g_reg, atol=1e-7)
     finally:
         trainer.close()
-    none = Finetuner(make_cfg(pretrained, tmp_path / "none", reg="none"))
+    none = build_run(make_cfg(pretrained, tmp_path / "none", reg="none"))
     try:
-        assert none.regulariser({}, None, None) is None
+        assert regulariser_loss(none, None) is None
     finally:
         none.close()
 
 
 def test_bc_only_objective_has_no_ppo_term(pretrained, tmp_path):
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", objective="bc_only", reg="bc",
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", objective="bc_only", reg="bc",
                                  n_init_episodes=4, env_kwargs={"success_distance": 1.5}))  # fmt: skip
     try:
-        while trainer._seeding():
-            trainer.iterate()
+        while seeding_due(trainer):
+            iterate(trainer)
         assert len(trainer.target) > 0
         before = [p.detach().clone() for p in trainer.policy.model.parameters()]
-        row = trainer.iterate()
+        row = iterate(trainer)
         assert "loss_ppo" not in row and row["loss_reg"] > 0 and row["updates"] > 0
         assert not all(torch.equal(a, b) for a, b in zip(before, trainer.policy.model.parameters()))
         # EMA (used by inference, evaluation and checkpoints) follows the fine-tuned weights
@@ -215,24 +170,24 @@ def _comparable(row: dict) -> dict:
 
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_path):
     common = dict(reg="bc", n_init_episodes=4, save_freq=1, env_kwargs={"success_distance": 1.2})
-    full = Finetuner(make_cfg(pretrained, tmp_path / "full", total_env_steps=120, **common))
+    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=120, **common))
     try:
-        full.run()
+        train(full)
     finally:
         full.close()
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
     train_rows = [r for r in rows if r["phase"] == "train"]
     assert len(train_rows) >= 3
     stop_at = int(train_rows[1]["env_steps"])  # interrupt after the 2nd fine-tune iteration
-    part = Finetuner(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
+    part = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
     try:
-        part.run()
+        train(part)
     finally:
         part.close()
-    resumed = Finetuner(make_cfg(pretrained, tmp_path / "part", total_env_steps=120, resume=True, **common))
+    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=120, resume=True, **common))
     try:
         assert resumed.counters.iteration == int(train_rows[1]["iteration"]) and len(resumed.target) > 0
-        resumed.run()
+        train(resumed)
     finally:
         resumed.close()
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
@@ -257,9 +212,9 @@ def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
         pretrained, tmp_path / "run", reg="none", n_envs=2, async_envs=True, env_timeout_s=30,
         env_kwargs={"crash_at_step": 6, "crash_marker": str(marker)},
     )  # fmt: skip
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        episodes = trainer.rollout()
+        episodes = rollout(trainer)
         assert marker.exists(), "the worker never crashed: the test did not test anything"
         assert trainer.counters.env_restarts == 1 and len(episodes) >= 2
         assert int(trainer.storage.env_steps.sum()) > 0
@@ -273,9 +228,9 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     cfg = make_cfg(
         pretrained, tmp_path / "run", reg="none", total_env_steps=64, eval_freq=0, n_eval_episodes=2
     )
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        trainer.run()
+        train(trainer)
     finally:
         trainer.close()
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
@@ -294,12 +249,12 @@ def test_pipelined_env_groups_fill_the_same_slots_as_one_group(pretrained, tmp_p
             pretrained, tmp_path / f"g{groups}", n_envs=3, async_envs=True, env_groups=groups,
             env_kwargs={"success_distance": 0.0},
         )  # fmt: skip
-        trainer = Finetuner(cfg)
+        trainer = build_run(cfg)
         try:
             envs = trainer.train_env
             assert [s.stop - s.start for s in envs.slices] == ([3] if groups == 1 else [2, 1])
             assert [v.num_envs for v in envs.groups] == [s.stop - s.start for s in envs.slices]
-            trainer.rollout()
+            rollout(trainer)
             st = trainer.storage
             stored[groups] = (st.obs["observation.state"].clone(), st.next_obs["observation.state"].clone())
             # every env executed every chunk of its 8-step episode and ended it at the last chunk
@@ -312,7 +267,7 @@ def test_pipelined_env_groups_fill_the_same_slots_as_one_group(pretrained, tmp_p
     assert not torch.equal(stored[1][0][:, 0], stored[1][0][:, 1])  # envs differ: the check has teeth
 
 
-def _snapshot(trainer: Finetuner) -> dict:
+def _snapshot(trainer: FinetuneRun) -> dict:
     return copy.deepcopy(
         {
             "planner": trainer.policy.model.state_dict(),
@@ -322,7 +277,7 @@ def _snapshot(trainer: Finetuner) -> dict:
     )
 
 
-def _restore_snapshot(trainer: Finetuner, snap: dict) -> None:
+def _restore_snapshot(trainer: FinetuneRun, snap: dict) -> None:
     trainer.policy.model.load_state_dict(snap["planner"])
     trainer.critic.load_state_dict(snap["critic"])
     for k, o in trainer.optimizers.items():
@@ -332,10 +287,10 @@ def _restore_snapshot(trainer: Finetuner, snap: dict) -> None:
 def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_path):
     """Planner and critic are clipped and stepped apart: scaling the critic's loss by 1e8 leaves the
     planner's update exactly as it was (with one shared norm clip it would all but vanish)."""
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="none"))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
     try:
-        trainer.rollout()
-        adv, ret, _ = trainer.advantages(trainer.storage)
+        rollout(trainer)
+        adv, ret, _ = compute_advantages(trainer, trainer.storage)
         st = trainer.storage
         obs = {k: v[:, 0].clone() for k, v in st.obs.items()}
         chains, old = st.chains[:, 0], st.log_probs[:, 0]
@@ -347,7 +302,7 @@ def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_pat
             ppo, _ = obj.ppo_loss(new, old, adv[:, 0], trainer.clip_eps, trainer.log_prob_scale)
             feats = obj.StateCritic.features(obs, trainer.policy.config.state_input_keys)
             critic = scale * (trainer.critic(feats) - ret[:, 0]).pow(2).mean()
-            norms = trainer._apply(ppo, critic)
+            norms = apply_gradients(trainer, ppo, critic)
             assert norms is not None and norms["critic_grad_norm"] > 0
             steps[scale] = [
                 (p - snap["planner"][k]).clone() for k, p in trainer.policy.model.state_dict().items()
@@ -360,15 +315,15 @@ def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_pat
 
 
 def test_critic_warmup_iterations_train_the_critic_only(pretrained, tmp_path):
-    trainer = Finetuner(make_cfg(pretrained, tmp_path / "run", reg="none", critic_warmup_iterations=1))
+    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none", critic_warmup_iterations=1))
     try:
         planner = [p.detach().clone() for p in trainer.planner_params]
         critic = [p.detach().clone() for p in trainer.critic_params]
-        row = trainer.iterate()
+        row = iterate(trainer)
         assert row["critic_warmup"] == 1 and "loss_ppo" not in row and row["loss_value"] > 0
         assert all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
         assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.critic_params, strict=True))
-        row = trainer.iterate()
+        row = iterate(trainer)
         assert row["critic_warmup"] == 0 and "loss_ppo" in row
         assert not all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
     finally:
@@ -383,9 +338,9 @@ def test_training_episodes_run_to_the_time_limit_unless_end_on_success(pretraine
         pretrained, tmp_path / "run", reg="none", n_envs=2, end_on_success=end_on_success,
         env_kwargs={"success_distance": 100.0, "episode_length": 8},
     )  # fmt: skip
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
-        episodes = trainer.rollout()
+        episodes = rollout(trainer)
         st = trainer.storage
         assert all(e["success"] for e in episodes)
         if end_on_success:
@@ -398,8 +353,8 @@ def test_training_episodes_run_to_the_time_limit_unless_end_on_success(pretraine
             # episode's first window
             assert not torch.equal(st.final_obs["observation.state"][-1], st.next_obs["observation.state"])
         # evaluation keeps the env config's own episode end (terminate_on_success=True)
-        assert trainer.evaluate()["eval_success_rate"] == 1.0
-        assert trainer.eval_env.call("terminate_on_success") == (True,) * trainer.eval_env.num_envs
+        assert evaluate(trainer)["eval_success_rate"] == 1.0
+        assert trainer.eval_env.vec.call("terminate_on_success") == (True,) * trainer.eval_env.num_envs
     finally:
         trainer.close()
 
@@ -411,13 +366,13 @@ def test_seeding_goes_on_until_a_success_or_its_budget(pretrained, tmp_path):
         pretrained, tmp_path / "run", objective="bc_only", reg="bc", n_envs=4, n_init_episodes=2,
         max_init_episodes=12, env_kwargs={"success_distance": 0.0},
     )  # fmt: skip
-    trainer = Finetuner(cfg)
+    trainer = build_run(cfg)
     try:
         phases = []
-        while trainer._seeding():
-            phases.append(trainer.iterate()["phase"])
+        while seeding_due(trainer):
+            phases.append(iterate(trainer)["phase"])
         assert phases == ["seed"] * 3 and trainer.counters.seed_episodes == 12
-        row = trainer.iterate()
+        row = iterate(trainer)
         assert row["phase"] == "train" and row["reg_updates"] == 0 and row["updates"] == 0
     finally:
         trainer.close()
@@ -430,11 +385,11 @@ def test_logprob_actions_clip_schedule_and_reward_scale_options(pretrained, tmp_
         "chunk": {"logprob_actions": "chunk"},
         "raw": {"running_reward_scale": False},
     }.items():
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / name, reg="none", clip_eps=0.05,
+        trainer = build_run(make_cfg(pretrained, tmp_path / name, reg="none", clip_eps=0.05,
                                      clip_eps_base=0.005, gamma_denoising=0.5, **extra))  # fmt: skip
         try:
-            trainer.rollout()
-            _, ret, _ = trainer.advantages(trainer.storage)
+            rollout(trainer)
+            _, ret, _ = compute_advantages(trainer, trainer.storage)
             runs[name] = (trainer.storage.chains.clone(), trainer.storage.log_probs.clone(), ret, trainer)
         finally:
             trainer.close()
@@ -466,15 +421,15 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
     """Hand-made outcomes on a real rollout's storage: env 0 succeeds first in chunk 0 of 2, env 1 never."""
     sizes = {}
     for until in (False, True):
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / f"u{until}", reg="bc", n_envs=2,
+        trainer = build_run(make_cfg(pretrained, tmp_path / f"u{until}", reg="bc", n_envs=2,
                                      target_until_success=until))  # fmt: skip
         try:
-            trainer.rollout()
+            rollout(trainer)
             st = trainer.storage
             st.chunk_success[:] = torch.tensor([[True, False], [True, False]])
             st.terminated[:] = False
             st.truncated[:] = torch.tensor([[False, False], [True, True]])
-            trainer.add_successes(st)
+            add_successes(trainer, st)
             sizes[until] = len(trainer.target)
             if until:  # the kept pair is chunk 0's, with its own observation window
                 assert torch.equal(trainer.target.buffers["toy"].chunks[0], st.chains[0, 0, -1])
@@ -486,15 +441,15 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
 def test_reg_timing_after_takes_the_regulariser_steps_after_the_ppo_epochs(pretrained, tmp_path):
     stats = {}
     for timing in ("joint", "after"):
-        trainer = Finetuner(make_cfg(pretrained, tmp_path / timing, reg="bc", reg_timing=timing))
+        trainer = build_run(make_cfg(pretrained, tmp_path / timing, reg="bc", reg_timing=timing))
         try:
-            trainer.rollout()
+            rollout(trainer)
             st = trainer.storage
             trainer.target.add_episode(
                 trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
             )
-            adv, ret, _ = trainer.advantages(st)
-            stats[timing] = trainer.update(st, adv, ret)
+            adv, ret, _ = compute_advantages(trainer, st)
+            stats[timing] = update(trainer, st, adv, ret)
             n_ft = len(trainer.chain.ft_indices)
         finally:
             trainer.close()

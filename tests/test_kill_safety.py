@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
-from lerobot_sodp.finetune.checkpoint import point_last_at, save_checkpoint
+from lerobot_sodp.finetune.checkpoint import check_start, point_last_at, save_checkpoint
 from lerobot_sodp.finetune.metrics import COLUMNS, MetricsLog, read_metrics
 
 
@@ -61,7 +61,7 @@ class _Processor:
 
 def test_save_checkpoint_stages_renames_and_never_replaces_a_saved_step(tmp_path):
     import torch
-    from test_policy import make_config
+    from helpers import make_config
 
     from lerobot_sodp.modeling_sodp import SODPPolicy
 
@@ -129,8 +129,8 @@ def test_stale_staging_of_a_dead_writer_is_removed_and_a_live_ones_kept(tmp_path
 
 
 def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path):
+    from helpers import make_config
     from lerobot.configs.policies import PreTrainedConfig
-    from test_policy import make_config
 
     from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
     from lerobot_sodp.finetune.config import FinetunePipelineConfig
@@ -149,15 +149,16 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path
     for state in ("missing", "empty"):
         if state == "empty":
             out.mkdir()
-        cfg = config()
-        cfg.validate()
-        assert cfg.resume is False, state
+        assert check_start(config()) is None, state  # nothing to resume: the run starts from the planner
     MetricsLog(out / "metrics.csv").append({"phase": "pretrained", "iteration": 0, "env_steps": 0})
-    cfg = config()
-    cfg.validate()
-    assert cfg.resume is False
-    cfg.validate()  # every process validates: the second look accepts the folder too
+    assert check_start(config()) is None
+    assert check_start(config()) is None  # every process judges the folder: the second look agrees
     assert read_metrics(MetricsLog(out / "metrics.csv").path) == []  # the fresh run's file starts empty
     (out / "checkpoints" / "000100").mkdir(parents=True)  # a checkpoint but no `last`: not ours to guess
     with pytest.raises(FileNotFoundError, match="checkpoints/last does not exist"):
-        config().validate()
+        check_start(config())
+    # without --resume=true a folder that holds anything is never written into
+    fresh = config()
+    fresh.resume = False
+    with pytest.raises(FileExistsError, match=r"--output_dir=.*run exists and is not empty; pass --resume"):
+        check_start(fresh)

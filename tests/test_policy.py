@@ -4,24 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import make_config
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.modeling_sodp import SODPPolicy
 from lerobot_sodp.processor_sodp import make_sodp_pre_post_processors
-
-
-def make_config(**overrides) -> SODPConfig:
-    feats = {OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(39,))}
-    if overrides.pop("with_pointcloud", False):
-        feats[OBS_POINTCLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(64, 3))
-    return SODPConfig(
-        device="cpu",
-        input_features=feats,
-        output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
-        **overrides,
-    )
 
 
 def fixed_batch(cfg: SODPConfig, batch_size: int = 16, seed: int = 0) -> dict[str, torch.Tensor]:

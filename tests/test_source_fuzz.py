@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import make_store, write_store
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from replay_data import write_flat, write_mtdiff
-from test_dp3_zarr import make_store, write_store
 
 from lerobot_sodp.data.sources.validate import SourceError
 from lerobot_sodp.scripts.convert import ConvertConfig, convert

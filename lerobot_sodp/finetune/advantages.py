@@ -1,5 +1,9 @@
-"""Advantages over chunks: GAE with a state critic (the default, as DPPO), or the whitened chunk reward
-(DDPO), plus the running scale of the discounted return that keeps the critic's targets near unit size.
+"""The advantage phase: GAE over chunks with a state critic (the default, as DPPO), or the whitened chunk
+reward (DDPO), with the running scale of the discounted return that keeps the critic's targets near unit
+size.
+
+In multi-task fine-tuning each task's rewards are scaled by its own return scale and its advantages
+standardised apart, so a task with large dense rewards does not drown the others' gradient.
 
 Each chunk is one step of the env MDP. An episode ends in a chunk either by a true termination (the return
 stops there) or by the time limit (truncation: the return goes on, so it is bootstrapped from V of the last
@@ -10,9 +14,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+from lerobot_sodp.finetune.objectives import StateCritic
+from lerobot_sodp.finetune.storage import RolloutStorage
+from lerobot_sodp.finetune.tasks import per_task_state
+
+if TYPE_CHECKING:
+    from lerobot_sodp.finetune.run import FinetuneRun
 
 
 def whiten(x: Tensor, eps: float = 1e-8) -> Tensor:
@@ -101,3 +113,86 @@ class ReturnScaler:
 
     def load_state_dict(self, state: dict) -> None:
         self.count, self.mean, self.var = float(state["count"]), float(state["mean"]), float(state["var"])
+
+
+def whiten_per_task(x: Tensor, task_envs: dict[str, Tensor]) -> Tensor:
+    """Standardise a (T, N) tensor within each task's columns."""
+    out = torch.empty_like(x)
+    for envs in task_envs.values():
+        out[:, envs] = whiten(x[:, envs])
+    return out
+
+
+class TaskReturnScalers:
+    """A `ReturnScaler` per task: each task's rewards are divided by the running std of its own discounted
+    return (Meta-World's dense rewards differ in scale between tasks)."""
+
+    def __init__(self, tasks: list[str], gamma: float):
+        self.scalers = {t: ReturnScaler(gamma) for t in tasks}
+
+    def update_and_scale(
+        self,
+        rewards: Tensor,
+        episode_ends: Tensor,
+        task_envs: dict[str, Tensor],
+        reduce_sum: Callable[[float], float] = float,
+    ) -> Tensor:
+        out = torch.empty_like(rewards)
+        for t, envs in task_envs.items():
+            scaler = self.scalers[t]
+            scaler.update(rewards[:, envs], episode_ends[:, envs], reduce_sum=reduce_sum)
+            out[:, envs] = scaler.scale(rewards[:, envs])
+        return out
+
+    @property
+    def std(self) -> float:
+        """The mean over tasks of each task's return std (the one task's own with one task)."""
+        return sum(s.std for s in self.scalers.values()) / len(self.scalers)
+
+    def state_dict(self) -> dict:
+        return {"tasks": {t: s.state_dict() for t, s in self.scalers.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Also reads a single `ReturnScaler`'s state (a one-task checkpoint of an earlier version)."""
+        states = per_task_state(state, list(self.scalers), "return scale")
+        for t, s in self.scalers.items():
+            s.load_state_dict(states[t])
+
+
+def critic_values(run: FinetuneRun, obs: dict[str, Tensor]) -> Tensor:
+    """V of observation windows with any leading shape (..., T_o, ...) -> (...)."""
+    keys = run.policy.config.state_input_keys
+    lead = obs[keys[0]].shape[: -len(run.obs_shapes[keys[0]])]
+    flat = {k: obs[k].reshape(-1, *run.obs_shapes[k]).to(run.device) for k in keys}
+    return run.critic(StateCritic.features(flat, keys)).cpu().view(lead)
+
+
+@torch.no_grad()
+def compute_advantages(
+    run: FinetuneRun, storage: RolloutStorage
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """(advantages, returns, values), each (T, N); returns/values only for gae.
+
+    Rewards are divided by the running return std of their task, then multiplied by the constant
+    reward_scale (in this order, as DPPO: a constant applied first would cancel in the std); GAE
+    bootstraps time-limit truncations from V(last window) and stops the return at true terminations
+    only. Advantages are standardised within each task."""
+    ft = run.ft
+    rewards = storage.rewards
+    if run.return_scaler is not None:
+        rewards = run.return_scaler.update_and_scale(
+            rewards, storage.dones, run.task_envs, reduce_sum=run.procs.sum
+        )
+    rewards = rewards * ft.reward_scale
+    if run.critic is None:
+        return whiten_per_task(rewards, run.task_envs), None, None
+    values = critic_values(run, storage.obs)
+    next_values = next_state_values(
+        values,
+        critic_values(run, storage.next_obs),
+        critic_values(run, storage.final_obs),
+        storage.terminated,
+        storage.truncated,
+    )
+    adv, returns = gae(rewards, values, next_values, storage.dones, ft.gamma, ft.gae_lambda)
+    return whiten_per_task(adv, run.task_envs), returns, values

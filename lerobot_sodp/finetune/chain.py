@@ -127,22 +127,3 @@ class FineTunedChain:
         horizon, action_dim = self.model.chunk_shape
         rows = horizon if self.log_prob_mask is None else int(self.log_prob_mask.sum().item())
         return rows * action_dim
-
-
-def rollout_pairs(storage, ft_indices: list[int]) -> dict:
-    """Every (chunk, fine-tuned step) pair of a rollout's storage, flattened in the order the update draws
-    them from: `chunk` and `step` (P,) index the flattened chunks and the fine-tuned steps, `obs` (each key
-    (P, T_o, ...)), `x_t` / `x_next` (P, H, A) the step's start and end, `old_log_probs` (P,)."""
-    obs = {k: v.flatten(0, 1) for k, v in storage.obs.items()}
-    chains, old = storage.chains.flatten(0, 1), storage.log_probs.flatten(0, 1)
-    n, n_ft = old.shape
-    chunk, step = torch.arange(n).repeat_interleave(n_ft), torch.arange(n_ft).repeat(n)
-    index = torch.tensor(ft_indices)[step]
-    return {
-        "chunk": chunk,
-        "step": step,
-        "obs": {k: v[chunk] for k, v in obs.items()},
-        "x_t": chains[chunk, index],
-        "x_next": chains[chunk, index + 1],
-        "old_log_probs": old[chunk, step],
-    }

@@ -10,6 +10,10 @@ them:
                             (run counters, target buffer, reward scale, per-process RNG)
     checkpoints/last -> <env_steps>
 
+The run folder beside them holds metrics.csv and learning_curve.png. `resume_point` decides where a run
+starts (the checkpoint it continues, or nothing) and `save_run` / `restore_run` write and read a run's whole
+state.
+
 A checkpoint is written to a hidden staging sibling (`.<step>.tmp-<pid>-<id>`, as every writer here:
 `lerobot_sodp.data.writing.staging`) and renamed into place, and refused if any weight is not finite, so a
 NaN never reaches a checkpoint; `last` is swapped with one atomic rename (LeRobot's `update_last_checkpoint`
@@ -20,9 +24,11 @@ never replaced or deleted; the next save removes what killed saves left.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import draccus
 import torch
@@ -34,10 +40,19 @@ from lerobot.utils.constants import (
     PRETRAINED_MODEL_DIR,
     TRAINING_STATE_DIR,
 )
+from lerobot.utils.random_utils import get_rng_state, set_rng_state
 from safetensors.torch import load_file, save_file
 
 from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
+from lerobot_sodp.finetune.counters import RunCounters
 
+if TYPE_CHECKING:
+    from lerobot_sodp.finetune.run import FinetuneRun
+
+logger = logging.getLogger(__name__)
+
+METRICS_CSV = "metrics.csv"
+LEARNING_CURVE = "learning_curve.png"
 FINETUNE_CONFIG = "finetune_config.json"
 FROZEN_MODEL = "frozen_model.safetensors"
 CRITIC = "critic.safetensors"
@@ -49,6 +64,44 @@ def rank_state_file(rank: int) -> str:
 
 def last_checkpoint_dir(output_dir: Path) -> Path:
     return Path(output_dir) / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
+
+
+def pretrained_dir(checkpoint_dir: Path) -> Path:
+    return Path(checkpoint_dir) / PRETRAINED_MODEL_DIR
+
+
+def resume_point(output_dir: Path, resume: bool) -> Path | None:
+    """The checkpoint this run continues from (`checkpoints/last`, resolved), or None for a run that starts
+    from the pre-trained planner.
+
+    `--resume=true` on a run stopped (or killed) before its first checkpoint starts it over: its folder is
+    missing, empty, or holds only our metrics.csv. Any other folder without `last`, and a non-empty folder
+    without `--resume=true`, is refused: nothing is overwritten. The answer depends on the folder alone, so
+    every process of a distributed run reaches the same one.
+    """
+    out = Path(output_dir)
+    last = last_checkpoint_dir(out)
+    if resume:
+        if last.exists():
+            return last.resolve()
+        empty = not out.exists() or not any(out.iterdir())
+        ours = (out / METRICS_CSV).is_file() and not any((out / CHECKPOINTS_DIR).glob("[0-9]*"))
+        if not (empty or ours):
+            raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
+        logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
+        return None
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(
+            f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
+            "or choose a new folder."
+        )
+    return None
+
+
+def check_start(cfg) -> Path | None:
+    """Validate the config and judge the run folder, once per process: the checkpoint to resume, or None."""
+    cfg.validate()
+    return resume_point(cfg.output_dir, cfg.resume)
 
 
 def point_last_at(checkpoint_dir: Path) -> None:
@@ -149,5 +202,59 @@ def load_training_state(
     return torch.load(path, weights_only=False)
 
 
-def pretrained_dir(checkpoint_dir: Path) -> Path:
-    return Path(checkpoint_dir) / PRETRAINED_MODEL_DIR
+def rank_state(run: FinetuneRun) -> dict:
+    """This process's part of a checkpoint: counters, RNG, target buffer, reward scale."""
+    return {
+        "counters": run.counters.state_dict(),
+        "rng": get_rng_state(),
+        "target_buffer": run.target.state_dict() if run.target is not None else None,
+        "return_scaler": run.return_scaler.state_dict() if run.return_scaler is not None else None,
+    }
+
+
+def restore_run(run: FinetuneRun, checkpoint_dir: Path) -> None:
+    """Everything `save_run` wrote besides the policy (loaded with the run): optimizers, frozen copy,
+    critic, and this process's counters, buffers and RNG."""
+    state = load_training_state(checkpoint_dir, run.procs.rank, run.optimizers, run.chain.frozen, run.critic)
+    run.counters = RunCounters.from_state_dict(state["counters"])
+    if run.target is not None and state["target_buffer"] is not None:
+        run.target.load_state_dict(state["target_buffer"])
+    if run.return_scaler is not None and state.get("return_scaler") is not None:
+        run.return_scaler.load_state_dict(state["return_scaler"])
+    set_rng_state(state["rng"])
+    logger.info(
+        f"Resumed from {checkpoint_dir} at iteration {run.counters.iteration}, "
+        f"{run.counters.env_steps} env steps"
+    )
+
+
+def save_run(run: FinetuneRun) -> Path | None:
+    """Checkpoint the run at its env step (main process; every process sends its state) and redraw the
+    learning curve; returns the checkpoint folder on the main process."""
+    from lerobot_sodp.finetune.metrics import plot_learning_curve
+
+    when = f"at env step {run.counters.env_steps}"
+    if run.procs.check_weights_agree([*run.planner_params, *run.critic_params], when):
+        logger.info(f"weights identical on {run.procs.world} processes {when}")
+    states = run.procs.gather_objects(rank_state(run))
+    path = None
+    if run.procs.is_main:
+        path = save_checkpoint(
+            run.output_dir,
+            run.counters.env_steps,
+            run.ft.total_env_steps,
+            policy=run.policy,
+            preprocessor=run.preprocessor,
+            postprocessor=run.postprocessor,
+            cfg=run.cfg,
+            optimizers=run.optimizers,
+            frozen=run.chain.frozen,
+            critic=run.critic,
+            rank_states=states,
+        )
+        plot_learning_curve(
+            run.output_dir / METRICS_CSV, run.output_dir / LEARNING_CURVE, title=", ".join(run.tasks)
+        )
+        logger.info(f"Checkpoint {path}")
+    run.procs.barrier()
+    return path

@@ -13,11 +13,13 @@ from pathlib import Path
 
 from lerobot import envs, policies  # noqa: F401  (registers LeRobot's env/policy choices for draccus)
 from lerobot.configs import parser
+from lerobot.configs.default import WandBConfig
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
+from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir, pretrained_dir
 from lerobot_sodp.finetune.precision import PRECISIONS
 from lerobot_sodp.finetune.tasks import assign_tasks
 
@@ -56,7 +58,7 @@ class FinetuneConfig:
     # Use gymnasium's AsyncVectorEnv (one worker process per env) instead of SyncVectorEnv.
     async_envs: bool = True
     # The async training envs run as this many groups, pipelined: the policy samples one group's chunks while
-    # the others execute theirs (rollout.EnvGroups; 1 = step all envs at once).
+    # the others execute theirs (envs.split_calls.EnvGroups; 1 = step all envs at once).
     env_groups: int = 2
     # Seconds a vector-env call may take before the workers are declared hung and restarted.
     env_timeout_s: float = 120.0
@@ -312,6 +314,11 @@ class FinetunePipelineConfig:
     repo_id: str | None = None
     # Create the Hub repo private.
     private: bool = False
+    # Live logging through LeRobot's wandb logger, as lerobot-train: --wandb.enable=true, --wandb.project,
+    # --wandb.mode=online|offline|disabled. Every metrics.csv column, an evaluation video, the checkpoints.
+    wandb: WandBConfig = field(default_factory=WandBConfig)
+    # The wandb run's name (None: wandb picks one).
+    job_name: str | None = None
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -321,13 +328,14 @@ class FinetunePipelineConfig:
             self.policy = load_policy_config(local, cli_overrides)
             self.policy.pretrained_path = local
         elif self.resume and self.output_dir is not None:
-            last = Path(self.output_dir) / "checkpoints" / "last" / "pretrained_model"
+            last = pretrained_dir(last_checkpoint_dir(Path(self.output_dir)))
             if last.is_dir():
                 cli_overrides = parser.get_cli_overrides("policy") or []
                 self.policy = load_policy_config(last, cli_overrides)
                 self.policy.pretrained_path = last
 
     def validate(self) -> None:
+        """Refuse a config that cannot run (the run folder is `checkpoint.resume_point`'s to judge)."""
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
         tasks = require_finetune_env(self.env).task_names()  # an unknown task name fails here
@@ -377,26 +385,6 @@ class FinetunePipelineConfig:
         warning = partial_chain_bc_warning(self.finetune, steps)
         if warning:
             logger.warning(warning)
-        out = Path(self.output_dir)
-        if self.resume and not (out / "checkpoints" / "last").exists():
-            empty = not out.exists() or not any(out.iterdir())  # killed before it wrote anything
-            ours = (out / "metrics.csv").is_file() and not any((out / "checkpoints").glob("[0-9]*"))
-            if not (empty or ours):
-                raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
-            # A run stopped (or killed) before its first checkpoint: nothing to resume, start over.
-            logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
-            self.resume = False
-            self._restarts_in_place = True  # later validations (every process) accept the folder too
-        elif (
-            not self.resume
-            and not getattr(self, "_restarts_in_place", False)
-            and out.exists()
-            and any(out.iterdir())
-        ):
-            raise FileExistsError(
-                f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
-                "or choose a new folder."
-            )
 
     @property
     def chain_steps(self) -> int:

@@ -57,7 +57,7 @@ def _fmt(value) -> str:
 PER_TASK = ("success_rate", "eval_success_rate", "target_buffer_size")
 
 
-def per_task_columns(tasks: list[str]) -> tuple[str, ...]:
+def per_task_metric_columns(tasks: list[str]) -> tuple[str, ...]:
     """The per-task columns of a multi-task run (none for one task: its columns are the overall ones)."""
     if len(tasks) < 2:
         return ()

@@ -1,5 +1,6 @@
 """The fine-tune objective (docs/method.md §3): PPO's clipped surrogate at every fine-tuned denoising step,
-and the regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage.
+and the regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage
+and its loss.
 
 Small pure functions over tensors; the trainer composes them. The regularisers call the same methods as
 pre-training (`SODPPlanner.loss`) and the sampler (`NoiseSchedule.step_distribution`), so what is
@@ -118,3 +119,8 @@ class StateCritic(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x).squeeze(-1)
+
+
+def value_loss(critic: StateCritic, obs: dict[str, Tensor], returns: Tensor, keys: list[str]) -> Tensor:
+    """The critic's regression to the lambda-returns: 0.5 * mean squared error."""
+    return 0.5 * (critic(StateCritic.features(obs, keys)) - returns).pow(2).mean()

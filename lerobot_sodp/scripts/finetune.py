@@ -30,7 +30,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 import lerobot_sodp  # noqa: F401  (registers sodp, metaworld_state, adroit)
 import lerobot_sodp.envs.toy_target  # noqa: F401  (registers sodp_toy_target, the test env)
 from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
-from lerobot_sodp.data.local import require_local_dataset
+from lerobot_sodp.finetune.checkpoint import check_start
 from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
 from lerobot_sodp.finetune.launch import relaunch_cpu_processes, single_process_cpu_launch_warning
 from lerobot_sodp.progress import interactive
@@ -63,9 +63,8 @@ The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-finetune --po
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
     from lerobot_sodp.finetune import hub
-    from lerobot_sodp.finetune.checkpoint import pretrained_dir
+    from lerobot_sodp.finetune.checkpoint import METRICS_CSV, pretrained_dir
     from lerobot_sodp.finetune.metrics import read_metrics
-    from lerobot_sodp.finetune.trainer import METRICS_CSV
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
     card = hub.model_card(
@@ -89,11 +88,11 @@ def env_steps_used(row: dict) -> int:
 def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
     """One line read back from the run folder: env steps used, the last evaluation's success with its
     episode count and standard error, the checkpoint to give lerobot-eval."""
+    from lerobot_sodp.finetune.checkpoint import METRICS_CSV, last_checkpoint_dir
     from lerobot_sodp.finetune.metrics import read_metrics
-    from lerobot_sodp.finetune.trainer import METRICS_CSV
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
-    last_link = Path(cfg.output_dir) / "checkpoints" / "last"  # the name lerobot-eval is given in the README
+    last_link = last_checkpoint_dir(Path(cfg.output_dir))  # the name lerobot-eval is given in the README
     named = last_link if last_link.resolve() == Path(checkpoint).resolve() else Path(checkpoint)
     last = rows[-1] if rows else {}
     evaluated = [r for r in rows if r.get("eval_success_rate") not in (None, "")]
@@ -115,33 +114,27 @@ def _parse(cfg: FinetunePipelineConfig) -> FinetunePipelineConfig:
     return cfg
 
 
-def check(cfg: FinetunePipelineConfig) -> None:
-    """What validate() checks, plus a reg=pretrain dataset that is not there (before any Hub lookup)."""
-    if cfg.finetune.reg == "pretrain":
-        spec = cfg.finetune.pretrain_dataset
-        require_local_dataset(spec.root, spec.repo_id, "--finetune.pretrain_dataset.root")
-    cfg.validate()
-
-
-def finetune(cfg: FinetunePipelineConfig) -> Path | None:
-    from lerobot_sodp.finetune.trainer import Finetuner
+def finetune(cfg: FinetunePipelineConfig, resumed_from: Path | None) -> Path | None:
+    """Build the run (from `checkpoint.check_start`'s answer), train it, push and summarise it."""
+    from lerobot_sodp.finetune.run import build_run
+    from lerobot_sodp.finetune.trainer import train
 
     with one_line_errors(PROG):
-        trainer = Finetuner(cfg)
-    warning = single_process_cpu_launch_warning(trainer.world)
+        run = build_run(cfg, resumed_from=resumed_from)
+    warning = single_process_cpu_launch_warning(run.procs.world)
     if warning:
         logging.warning(warning)
     try:
         with logs_above_the_bar():
-            path = trainer.run()
+            path = train(run)
     finally:
-        trainer.close()
-    if trainer.is_main and path is not None:
+        run.close()
+    if run.procs.is_main and path is not None:
         if cfg.push_to_hub:
             logging.info(f"Model pushed to {push_final(cfg, path)}")
         logging.info(final_summary(cfg, path))
-    trainer.acc.wait_for_everyone()
-    trainer.acc.end_training()
+    run.procs.acc.wait_for_everyone()
+    run.procs.acc.end_training()
     return path
 
 
@@ -169,8 +162,8 @@ def main() -> None:
     register_third_party_plugins()
     with one_line_errors(PROG, config_errors=True):
         cfg = _parse()
-        check(cfg)
-    finetune(cfg)
+        resumed_from = check_start(cfg)
+    finetune(cfg, resumed_from)
 
 
 if __name__ == "__main__":

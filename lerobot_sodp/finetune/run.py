@@ -1,0 +1,265 @@
+"""The run record of a fine-tune: everything the loop reads and writes, built once by `build_run`.
+
+The loop (`trainer.py`) and the phases (`rollout`, `advantages`, `update`, `evaluation`, `checkpoint`) are
+functions over this record, so every piece of state a phase touches is named here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.random_utils import set_seed
+
+from lerobot_sodp.constants import ACTION
+from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.chunk_env import make_chunk_vector_env
+from lerobot_sodp.envs.split_calls import EnvGroups, SplitVectorEnv
+from lerobot_sodp.finetune import checkpoint
+from lerobot_sodp.finetune import objectives as obj
+from lerobot_sodp.finetune.advantages import TaskReturnScalers
+from lerobot_sodp.finetune.buffers import TaskTargetBuffers
+from lerobot_sodp.finetune.chain import FineTunedChain
+from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
+from lerobot_sodp.finetune.counters import RunCounters
+from lerobot_sodp.finetune.distributed import Processes
+from lerobot_sodp.finetune.metrics import MetricsLog, per_task_metric_columns
+from lerobot_sodp.finetune.precision import flush_denormals, resolve_precision
+from lerobot_sodp.finetune.rollout import ObservationAdapter
+from lerobot_sodp.finetune.storage import RolloutStorage
+from lerobot_sodp.finetune.tasks import assign_tasks, envs_by_task
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(eq=False)
+class FinetuneRun:
+    cfg: FinetunePipelineConfig
+    ft: FinetuneConfig
+    env_cfg: FinetuneEnvConfig
+    procs: Processes
+    device: torch.device
+    output_dir: Path
+    resumed_from: Path | None  # the checkpoint this run continued from; None: started from the planner
+    # ---- policy and the fine-tuned chain
+    policy: torch.nn.Module
+    preprocessor: Callable
+    postprocessor: Callable
+    adapter: ObservationAdapter
+    chain: FineTunedChain
+    precision: str
+    obs_shapes: dict[str, tuple[int, ...]]  # each observation key's window shape (T_o, ...)
+    # ---- the PPO objective's constants, per fine-tuned denoising step
+    clip_eps: torch.Tensor
+    step_weights: torch.Tensor
+    log_prob_scale: float
+    # ---- tasks: env i of the rollout runs env_tasks[i]
+    tasks: list[str]
+    env_tasks: list[str]
+    task_envs: dict[str, torch.Tensor]  # task -> the env indices (rollout columns) that run it
+    # ---- optimisation
+    planner_params: list[torch.nn.Parameter]
+    critic: obj.StateCritic | None
+    critic_params: list[torch.nn.Parameter]
+    critic_keys: list[str]
+    optimizers: dict[str, torch.optim.Optimizer]
+    return_scaler: TaskReturnScalers | None
+    target: TaskTargetBuffers | None
+    reg_batch_size: int
+    pretrain_batches: Iterator | None
+    # ---- envs and storage
+    n_steps: int
+    make_train_envs: Callable[[], EnvGroups]
+    make_env: Callable[[list[str]], object]
+    train_env: EnvGroups
+    storage: RolloutStorage
+    eval_env: SplitVectorEnv | None = None
+    eval_env_tasks: list[str] | None = None
+    # ---- where the run stands
+    counters: RunCounters | None = None
+    metrics: MetricsLog | None = None
+    stop_requested: bool = False
+
+    def close(self) -> None:
+        for env in (self.train_env, self.eval_env):
+            if env is not None:
+                with contextlib.suppress(Exception):  # closing dead workers must not mask the real error
+                    env.close()
+
+
+_UNCHECKED = object()
+
+
+def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHECKED) -> FinetuneRun:
+    """Policy, chain, critic, optimizers, buffers, scalers, envs, storage and counters of a run (restored
+    from `resumed_from`, the answer of `checkpoint.check_start`, which runs here unless the caller ran it)."""
+    from accelerate import Accelerator
+
+    from lerobot_sodp.modeling_sodp import SODPPolicy
+
+    if resumed_from is _UNCHECKED:
+        resumed_from = checkpoint.check_start(cfg)
+    ft, env_cfg = cfg.finetune, cfg.env
+    procs = Processes(accelerator or Accelerator(cpu=cfg.policy.device == "cpu"))
+    procs.barrier()  # every process judged the output folder before anyone writes to it
+    if ft.torch_threads:
+        torch.set_num_threads(ft.torch_threads)
+    flush_denormals()
+    set_seed(cfg.seed + procs.rank)
+    device = procs.device
+
+    # ---- Policy, processors and the frozen pre-trained copy
+    load_from = checkpoint.pretrained_dir(resumed_from) if resumed_from else Path(cfg.policy.pretrained_path)
+    cfg.policy.device = device.type
+    own_steps = cfg.policy.num_inference_steps
+    cfg.policy.num_inference_steps = cfg.chain_steps  # the chain that is sampled, fine-tuned and saved
+    precision = resolve_precision(ft.precision, device)
+    logger.info(
+        f"chain of {cfg.chain_steps} DDIM steps (the planner's own: {own_steps}); denoiser precision "
+        f"{precision} in the update, fp32 in the rollout and evaluation"
+    )
+    policy = SODPPolicy.from_pretrained(load_from, config=cfg.policy).to(device)
+    if resumed_from is None:
+        policy.load_ema_into_model()  # fine-tune the weights the checkpoint is evaluated with
+    policy.copy_weights_to_ema()
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(load_from),
+        preprocessor_overrides={"device_processor": {"device": device.type}},
+    )
+    pcfg = policy.config
+    chain = FineTunedChain(
+        policy.model,
+        ft.ft_denoising_steps,
+        log_prob_mask=_log_prob_mask(ft, pcfg, device),
+        noise_clip=ft.noise_clip,
+        log_prob_clamp=(ft.logprob_min, None) if ft.logprob_min is not None else None,
+        precision=precision,
+    )
+    obs_keys = policy.observation_keys
+    obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in obs_keys}
+    chain_shape = (pcfg.num_inference_steps + 1, pcfg.horizon, pcfg.action_feature.shape[0])
+    n_ft = len(chain.ft_indices)
+    base = ft.clip_eps if ft.clip_eps_base is None else ft.clip_eps_base
+
+    # ---- Tasks: env i runs env_tasks[i] (round-robin); with several, one planner learns them all
+    tasks = env_cfg.task_names()
+    env_tasks = assign_tasks(tasks, ft.n_envs)
+
+    # ---- Optimizers (planner and critic apart), critic, reward scale, target buffer, pre-training data
+    planner_params = list(policy.model.parameters())
+    optimizers = {"planner": torch.optim.Adam(planner_params, lr=ft.lr, eps=1e-5)}
+    critic, critic_params = None, []
+    if ft.uses_critic:
+        if not pcfg.state_input_keys:
+            raise ValueError("--finetune.advantage=gae needs a state observation for the critic")
+        in_dim = sum(math.prod(obs_shapes[k]) for k in pcfg.state_input_keys)
+        with torch.random.fork_rng(devices=[]):  # the same initial critic on every process
+            torch.manual_seed(cfg.seed)
+            critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(device)
+        critic_params = list(critic.parameters())
+        optimizers["critic"] = torch.optim.Adam(critic_params, lr=ft.critic_lr, eps=1e-5)
+    # Chunks per regulariser batch: by default as many as a PPO minibatch's pairs come from.
+    reg_batch_size = ft.reg_batch_size or max(1, ft.minibatch_size // n_ft)
+    adapter = ObservationAdapter(preprocessor, obs_keys)
+
+    # ---- Envs
+    make_env = functools.partial(_make_env, env_cfg, pcfg, ft.async_envs)
+    make_train_envs = functools.partial(_make_train_envs, make_env, env_tasks, ft)
+    n_steps = ft.n_steps or math.ceil(env_cfg.episode_length / pcfg.n_action_steps)
+    train_env = make_train_envs()
+    run = FinetuneRun(
+        cfg=cfg, ft=ft, env_cfg=env_cfg, procs=procs, device=device, output_dir=Path(cfg.output_dir),
+        resumed_from=resumed_from, policy=policy, preprocessor=preprocessor, postprocessor=postprocessor,
+        adapter=adapter, chain=chain, precision=precision, obs_shapes=obs_shapes,
+        clip_eps=obj.denoising_clip_schedule(n_ft, ft.clip_eps, base, ft.clip_eps_rate).to(device),
+        step_weights=obj.denoising_discount(n_ft, ft.gamma_denoising).to(device),
+        log_prob_scale=1.0 / chain.log_prob_dims if ft.logprob_reduction == "mean" else 1.0,
+        tasks=tasks, env_tasks=env_tasks, task_envs=envs_by_task(env_tasks),
+        planner_params=planner_params, critic=critic, critic_params=critic_params,
+        critic_keys=list(pcfg.state_input_keys), optimizers=optimizers,
+        return_scaler=TaskReturnScalers(tasks, ft.gamma) if ft.running_reward_scale else None,
+        target=(
+            TaskTargetBuffers(tasks, ft.target_size, obs_shapes, chain_shape[1:]) if ft.uses_target_buffer
+            else None
+        ),
+        reg_batch_size=reg_batch_size,
+        pretrain_batches=(
+            _pretrain_batches(ft, pcfg, cfg.seed + procs.rank, preprocessor, obs_keys, reg_batch_size)
+            if ft.reg == "pretrain" else None
+        ),
+        n_steps=n_steps, make_train_envs=make_train_envs, make_env=make_env, train_env=train_env,
+        storage=RolloutStorage.allocate(n_steps, ft.n_envs, obs_shapes, chain_shape, n_ft),
+        counters=RunCounters(),
+    )  # fmt: skip
+    try:
+        if resumed_from is not None:
+            checkpoint.restore_run(run, resumed_from)
+        if procs.is_main:
+            run.metrics = MetricsLog(
+                run.output_dir / checkpoint.METRICS_CSV,
+                resume_iteration=run.counters.iteration if resumed_from is not None else None,
+                extra_columns=per_task_metric_columns(tasks),
+            )
+    except BaseException:
+        run.close()
+        raise
+    return run
+
+
+def _log_prob_mask(ft: FinetuneConfig, pcfg, device: torch.device) -> torch.Tensor | None:
+    """(H, 1): 1 on the chunk's executed steps (`logprob_actions=executed`); None = the whole chunk."""
+    if ft.logprob_actions == "chunk":
+        return None
+    mask = torch.zeros(pcfg.horizon, 1)
+    mask[pcfg.executed_slice] = 1.0
+    return mask.to(device)
+
+
+def _make_env(env_cfg: FinetuneEnvConfig, pcfg, use_async: bool, tasks: list[str],
+              terminate_on_success: bool | None = None):  # fmt: skip
+    """A vector env whose env i runs tasks[i]. `terminate_on_success`: None keeps the env config's choice
+    (evaluation)."""
+    factories = [
+        functools.partial(env_cfg.make_single_env, task, terminate_on_success=terminate_on_success)
+        for task in tasks
+    ]
+    return make_chunk_vector_env(
+        factories, pcfg.n_obs_steps, pcfg.n_action_steps, use_async, preload=env_cfg.worker_modules
+    )
+
+
+def _make_train_envs(make_env: Callable, env_tasks: list[str], ft: FinetuneConfig) -> EnvGroups:
+    def make_group(envs: range):
+        return make_env([env_tasks[i] for i in envs], terminate_on_success=ft.end_on_success)
+
+    return EnvGroups(make_group, ft.n_envs, ft.env_groups if ft.async_envs else 1)
+
+
+def _pretrain_batches(ft: FinetuneConfig, pcfg, seed: int, preprocessor, obs_keys: list[str],
+                      batch_size: int) -> Iterator:  # fmt: skip
+    """reg=pretrain's batches: the pre-training loss's windows, gathered a batch at a time in memory."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    from lerobot_sodp.data.loading.dataset import make_pretrain_dataset
+
+    spec = ft.pretrain_dataset
+    meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
+    dataset = make_pretrain_dataset(
+        spec.repo_id, root=spec.root, delta_timestamps=resolve_delta_timestamps(pcfg, meta)
+    )
+    generator = torch.Generator().manual_seed(seed)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=generator)
+    while True:
+        for batch in loader:
+            out = preprocessor({k: batch[k] for k in [*obs_keys, ACTION]})
+            yield {k: out[k] for k in obs_keys}, out[ACTION]

@@ -1,0 +1,74 @@
+"""`--wandb.enable=true`: a fine-tune's metrics, evaluation videos and checkpoints reach wandb through
+LeRobot's own logger (offline mode: the run's records are read back from its .wandb file)."""
+
+from pathlib import Path
+
+import pytest
+from helpers import make_cfg
+from lerobot.configs.default import WandBConfig
+
+from lerobot_sodp.finetune.metrics import read_metrics
+from lerobot_sodp.finetune.run import build_run
+from lerobot_sodp.finetune.trainer import train
+
+
+def _records(run_dir: Path) -> dict[str, list]:
+    """The history rows ({key: value}) and the artifact names of an offline wandb run."""
+    from wandb.proto import wandb_internal_pb2 as pb
+    from wandb.sdk.internal import datastore
+
+    (path,) = run_dir.glob("run-*.wandb")
+    store = datastore.DataStore()
+    store.open_for_scan(str(path))
+    out: dict[str, list] = {"history": [], "artifacts": []}
+    while (data := store.scan_data()) is not None:
+        record = pb.Record()
+        record.ParseFromString(data)
+        kind = record.WhichOneof("record_type")
+        if kind == "history":
+            items = record.history.item  # a media value is nested: ("eval/video", "path"), ...
+            out["history"].append({i.key or ".".join(i.nested_key): i.value_json for i in items})
+        elif kind == "artifact":
+            out["artifacts"].append(record.artifact.name)
+    return out
+
+
+def test_wandb_gets_every_metrics_column_the_eval_video_and_the_checkpoint(pretrained, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    cfg = make_cfg(pretrained, tmp_path / "run", total_env_steps=64, eval_freq=1, n_eval_episodes=2)
+    cfg.wandb = WandBConfig(enable=True, project="sodp-test", mode="offline")
+    run = build_run(cfg)
+    try:
+        checkpoint = train(run)
+    finally:
+        run.close()
+    rows = read_metrics(tmp_path / "run" / "metrics.csv")
+    (run_dir,) = (tmp_path / "run" / "wandb").glob("offline-run-*")
+    records = _records(run_dir)
+    for row in rows:  # every filled column of every row, under train/ or eval/, at its env step
+        step = str(int(float(row["env_steps"])))
+        at_step = {k: v for r in records["history"] if r.get("_step") == step for k, v in r.items()}
+        for column, value in row.items():
+            if value in ("", "nan"):
+                continue
+            key = f"eval/{column.removeprefix('eval_')}" if column.startswith("eval_") else f"train/{column}"
+            assert key in at_step, (key, step)
+            if column != "phase":
+                assert float(at_step[key]) == pytest.approx(float(value), rel=1e-5), (key, step)
+    evaluated = [str(int(float(r["env_steps"]))) for r in rows if r["eval_success_rate"] != ""]
+    filmed = [r["_step"] for r in records["history"] if "eval/video.path" in r]
+    assert filmed == evaluated and len(evaluated) == 3  # the pre-trained planner's and two more
+    videos = sorted((tmp_path / "run" / "eval_videos").glob("*.mp4"))
+    assert len(videos) == len(evaluated) and all(v.stat().st_size > 0 for v in videos)
+    assert len(records["artifacts"]) == 1 and checkpoint.name in records["artifacts"][0]
+
+
+def test_wandb_stays_off_unless_enabled(pretrained, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    cfg = make_cfg(pretrained, tmp_path / "run", total_env_steps=16, eval_freq=1, n_eval_episodes=1)
+    run = build_run(cfg)
+    try:
+        train(run)
+    finally:
+        run.close()
+    assert not (tmp_path / "run" / "wandb").exists() and not (tmp_path / "run" / "eval_videos").exists()
