@@ -3,7 +3,7 @@
 Both write the same Meta-World-shaped flat buffer (39-d state, 4-d action, reward, done, success; 500-step
 episodes) to a LeRobotDataset v3 in one run, on this machine; prints transitions/s of each and the ratio.
 
-    .venv/bin/python eval/bench_convert.py [--episodes 200] [--baseline_episodes 10]
+    .venv/bin/python -m eval.bench_convert [--episodes 200] [--baseline_episodes 10]
 """
 
 from __future__ import annotations
@@ -17,21 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def make_buffer(path: Path, episodes: int, length: int = 500, seed: int = 0) -> int:
-    rng = np.random.default_rng(seed)
-    n = episodes * length
-    dones = np.zeros(n, np.float32)
-    dones[length - 1 :: length] = 1
-    np.savez(
-        path,
-        observations=rng.normal(size=(n, 39)).astype(np.float32),
-        actions=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-        rewards=rng.normal(size=n).astype(np.float32),
-        dones=dones,
-        success=(rng.random(n) < 0.1).astype(np.float32),
-    )
-    return n
+from eval.runs import write_flat_buffer
 
 
 def bench_fast(buffer: Path, root: Path) -> float:
@@ -81,7 +67,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_convert_"))
     try:
         buffer = tmp / "reach-v3.npz"
-        n_fast = make_buffer(buffer, args.episodes)
+        n_fast = write_flat_buffer(buffer, np.random.default_rng(0), args.episodes * 500, 500)
         fast_s = bench_fast(buffer, tmp / "fast")
         n_slow = args.baseline_episodes * 500
         slow_s = bench_add_frame(buffer, tmp / "slow", args.baseline_episodes)

@@ -1,6 +1,6 @@
 """Memory of async env workers, with and without the forkserver preload (lerobot_sodp.envs.vector).
 
-    .venv/bin/python eval/bench_env_memory.py [--env=metaworld_state --task=reach-v3 --n_envs=4]
+    .venv/bin/python -m eval.bench_env_memory [--env=metaworld_state --task=reach-v3 --n_envs=4]
 
 Each variant runs in a fresh interpreter (a forkserver's preload is fixed when it starts); prints the mean
 Rss, Pss and private dirty memory per worker, read from /proc/<pid>/smaps_rollup after a reset, and the ratio.
@@ -12,6 +12,9 @@ import json
 import os
 import subprocess
 import sys
+
+from eval.procs import smaps_rollup_kb
+from eval.runs import REPO_ROOT
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -38,11 +41,9 @@ def measure(env: str, task: str, n_envs: int, preload: bool) -> dict[str, float]
         rollout.vec_reset(vec, list(range(n_envs)), timeout=None)
         totals = {"Rss": 0, "Pss": 0, "Private_Dirty": 0}
         for proc in vec.processes:
-            with open(f"/proc/{proc.pid}/smaps_rollup") as f:
-                for line in f:
-                    key = line.split(":")[0]
-                    if key in totals:
-                        totals[key] += int(line.split()[1])
+            fields = smaps_rollup_kb(proc.pid)
+            for key in totals:
+                totals[key] += fields[key]
         return {k: v / 1024 / n_envs for k, v in totals.items()}
     finally:
         vec.close()
@@ -63,7 +64,8 @@ def main() -> None:
         out = subprocess.run(
             [
                 sys.executable,
-                __file__,
+                "-m",
+                __spec__.name,
                 f"--env={args.env}",
                 f"--task={args.task}",
                 f"--n_envs={args.n_envs}",
@@ -72,6 +74,7 @@ def main() -> None:
             capture_output=True,
             text=True,
             check=True,
+            cwd=REPO_ROOT,
         )
         results[variant] = json.loads(out.stdout.strip().splitlines()[-1])
     print(f"env={args.env} task={args.task} n_envs={args.n_envs} (MB per worker)")

@@ -1,6 +1,6 @@
 """Fine-tune throughput vs raw env throughput on the same envs (goal: >= 50%).
 
-    .venv/bin/python eval/bench_finetune.py --policy_path=CKPT [--task=reach-v3 --n_envs=8 --iterations=1]
+    .venv/bin/python -m eval.bench_finetune --policy_path=CKPT [--task=reach-v3 --n_envs=8 --iterations=1]
         [--repeats=3] [--previous]
 
 `--previous` also measures, in the same run and on the same machine, the fine-tuner at its earlier compute
@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from eval.runs import make_finetuner
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -107,36 +109,26 @@ def cli_settings(args) -> dict:
 
 def run(args, overrides: dict) -> tuple[float, float]:
     """Measure one setting; returns (median fine-tune env steps/s, median update s per 4000 env steps)."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    import lerobot_sodp  # noqa: F401
-    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
-    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
-
     torch.set_num_threads(args.torch_threads)
-    policy = PreTrainedConfig.from_pretrained(args.policy_path, cli_overrides=[f"--device={args.device}"])
-    policy.pretrained_path = Path(args.policy_path)
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = FinetunePipelineConfig(
-            env=MetaworldStateEnvConfig(task=args.task),
-            policy=policy,
-            finetune=FinetuneConfig(
-                n_envs=args.n_envs,
-                n_init_episodes=0,
-                critic_warmup_iterations=0,
-                eval_freq=-1,
-                save_freq=0,
-                torch_threads=args.torch_threads,
-                **{**cli_settings(args), **overrides},
-            ),
-            output_dir=Path(tmp) / "run",
+        trainer = make_finetuner(
+            args.policy_path,
+            args.task,
+            Path(tmp) / "run",
+            device=args.device,
+            n_envs=args.n_envs,
+            n_init_episodes=0,
+            critic_warmup_iterations=0,
+            eval_freq=-1,
+            save_freq=0,
+            torch_threads=args.torch_threads,
+            **{**cli_settings(args), **overrides},
         )
-        trainer = Finetuner(cfg)
         try:
             results = [measure(trainer, args) for _ in range(args.repeats)]
         finally:
             trainer.close()
+    cfg = trainer.cfg
     f = cfg.finetune
     print(
         f"[{'previous' if overrides else 'current'} settings] task={args.task} device={args.device} "

@@ -1,6 +1,6 @@
 """Long-run memory: RSS of the fine-tuner's learner and env workers over a long `lerobot-sodp-finetune` run.
 
-    python eval/bench_longrun_memory.py [--env=toy|metaworld] [--env_steps=500000] [--policy_path=P]
+    python -m eval.bench_longrun_memory [--env=toy|metaworld] [--env_steps=500000] [--policy_path=P]
 
 Starts one fine-tune (8 envs, full 500-step episodes, the default recipe; eval and checkpoints as a long
 run makes them) and samples every `--every` seconds the learner's RSS and the summed PSS of its
@@ -8,8 +8,9 @@ descendants (env workers, forkserver) from /proc, with the run's env steps from 
 samples and, between the first 10% of the run (buffers filling, first evaluation envs) and its last
 iteration (the final save, the workers' shutdown), the growth per 100k env steps of each (least-squares
 slope). `toy` (`sodp_toy_target`, 500-step episodes) isolates our own
-code; `metaworld` adds MuJoCo and Meta-World (reach-v3). The planner is built as in eval/kill_resume.py
-unless `--policy_path` is given (39-d state, 4-d action).
+code; `metaworld` adds MuJoCo and Meta-World (reach-v3). The planner is the kill test's small one
+(`eval.runs.build_planner`: 39-d state, 4-d action) unless `--policy_path` is given. A temporary work folder
+is removed when the run succeeds; `--work` is kept.
 """
 
 from __future__ import annotations
@@ -17,31 +18,14 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from kill_resume import BIN, ENV, build_planner, descendants
 
+from eval.procs import descendants, pss_mb, rss_mb
+from eval.runs import BIN, build_planner, offline_env, work_folder
 from lerobot_sodp.finetune.metrics import read_metrics
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return 0.0
-
-
-def pss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
-                return int(line.split()[1]) / 1024
-    except (FileNotFoundError, ProcessLookupError):
-        pass
-    return 0.0
 
 
 def env_steps(out: Path) -> int:
@@ -67,8 +51,23 @@ def main() -> None:
     ap.add_argument("--every", type=float, default=5.0, help="seconds between samples")
     ap.add_argument("--work", type=Path, default=None)
     args = ap.parse_args()
-    work = args.work or Path(tempfile.mkdtemp(prefix="longrun_memory_"))
-    work.mkdir(parents=True, exist_ok=True)
+    with work_folder(args.work, "longrun_memory_") as work:
+        samples = sample_run(args, work)
+    # after warm-up, and before the last iteration's end (the final save and the shutdown of the workers)
+    late = [s for s in samples if 0.1 * args.env_steps <= s[1] < args.env_steps and s[2] > 0]
+    steps = [s[1] for s in late]
+    learner_slope = slope_per_100k(steps, [s[2] for s in late])
+    workers_slope = slope_per_100k(steps, [s[3] for s in late])
+    print(
+        f"\nafter the first 10% ({len(late)} samples): learner RSS {late[0][2]:.0f} -> {late[-1][2]:.0f} MB, "
+        f"{learner_slope:+.1f} MB per 100k env steps; workers PSS {late[0][3]:.0f} -> {late[-1][3]:.0f} MB, "
+        f"{workers_slope:+.1f} MB per 100k env steps"
+    )
+
+
+def sample_run(args, work: Path) -> list[tuple[float, int, float, float, int]]:
+    """Run the fine-tune under `work`, printing and returning (s, env steps, learner RSS MB, workers PSS MB,
+    workers) every `--every` seconds."""
     planner = args.policy_path or build_planner(work)
     out = work / f"ft_{args.env}"
     env = (
@@ -84,7 +83,7 @@ def main() -> None:
     print(" ".join(cmd))
     samples = []
     with open(work / "finetune.log", "w") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=ENV)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=offline_env())
         start = time.monotonic()
         print(f"{'s':>6s} {'env steps':>10s} {'learner RSS MB':>15s} {'workers PSS MB':>15s} {'workers':>8s}")
         while proc.poll() is None:
@@ -103,16 +102,7 @@ def main() -> None:
             )
     if proc.wait() != 0:
         raise SystemExit(f"the fine-tune failed (exit {proc.returncode}); see {work / 'finetune.log'}")
-    # after warm-up, and before the last iteration's end (the final save and the shutdown of the workers)
-    late = [s for s in samples if 0.1 * args.env_steps <= s[1] < args.env_steps and s[2] > 0]
-    steps = [s[1] for s in late]
-    learner_slope = slope_per_100k(steps, [s[2] for s in late])
-    workers_slope = slope_per_100k(steps, [s[3] for s in late])
-    print(
-        f"\nafter the first 10% ({len(late)} samples): learner RSS {late[0][2]:.0f} -> {late[-1][2]:.0f} MB, "
-        f"{learner_slope:+.1f} MB per 100k env steps; workers PSS {late[0][3]:.0f} -> {late[-1][3]:.0f} MB, "
-        f"{workers_slope:+.1f} MB per 100k env steps"
-    )
+    return samples
 
 
 if __name__ == "__main__":

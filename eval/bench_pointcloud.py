@@ -1,7 +1,7 @@
 """Point-cloud Adroit throughput: env steps/s with and without point clouds, and the encoder's forward time.
 
-    python eval/bench_pointcloud.py                      # door, hammer, pen on one core, 84x84, 512 points
-    python eval/bench_pointcloud.py --tasks door --steps 1000 --cores 2
+    python -m eval.bench_pointcloud                      # door, hammer, pen on one core, 84x84, 512 points
+    python -m eval.bench_pointcloud --tasks door --steps 1000 --cores 2
 
 The goal is >= 150 point-cloud env steps/s on one core at 84x84 and 512 points. The run is pinned
 to `--cores` CPU cores (Mesa's software GL included) and torch to as many threads; on one core Mesa's

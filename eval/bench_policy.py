@@ -8,7 +8,7 @@ Prints, from one run on one machine:
   3. end-to-end lerobot-train steps/s (its own data_s + updt_s log) beside model-only steps/s for the same
      batch.
 
-    python eval/bench_policy.py [--quick] [--device=cuda]
+    python -m eval.bench_policy [--quick] [--device=cuda]
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import os
 import platform
 import re
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
+from eval.runs import BIN, offline_env
 from lerobot_sodp.configuration_sodp import SODPConfig
 from lerobot_sodp.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_sodp.modeling_sodp import SODPPolicy
@@ -144,10 +144,9 @@ def write_bench_dataset(root: Path, n_episodes: int, length: int) -> None:
 
 def lerobot_train_step_times(root: Path, out: Path, batch_size: int, steps: int) -> tuple[float, float]:
     """(data_s, updt_s) per step from lerobot-train's own last log line."""
-    exe = Path(sys.executable).parent / "lerobot-train"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
+    env = offline_env(OMP_NUM_THREADS="1")
     args = [
-        str(exe),
+        str(BIN / "lerobot-train"),
         "--policy.type=sodp",
         "--dataset.repo_id=local/bench",
         f"--dataset.root={root}",

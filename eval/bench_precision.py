@@ -1,6 +1,6 @@
 """The error bf16 puts into the PPO ratio, on a real planner and real rollouts, against fp32.
 
-    .venv/bin/python eval/bench_precision.py --policy_path=CKPT [--task=reach-v3 --n_envs=8]
+    .venv/bin/python -m eval.bench_precision --policy_path=CKPT [--task=reach-v3 --n_envs=8]
 
 One fp32 rollout of the fine-tuner (real observations and denoising chains), then every (chunk, fine-tuned
 step) pair's log-probability recomputed under fp32 and under bf16 autocast. Prints the per-dimension
@@ -16,28 +16,18 @@ from pathlib import Path
 
 import torch
 
+from eval.runs import make_finetuner
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: Path):
     """A fine-tuner at `precision`, one rollout, and every pair of it: (trainer, pairs)."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
     from lerobot_sodp.finetune.chain import rollout_pairs
-    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
 
-    policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=["--device=cpu"])
-    policy.pretrained_path = Path(policy_path)
-    cfg = FinetunePipelineConfig(
-        env=MetaworldStateEnvConfig(task=task),
-        policy=policy,
-        finetune=FinetuneConfig(n_envs=n_envs, n_init_episodes=0, eval_freq=-1, precision=precision),
-        output_dir=out,
-    )
-    trainer = Finetuner(cfg)
+    trainer = make_finetuner(policy_path, task, out, n_envs=n_envs, n_init_episodes=0, eval_freq=-1,
+                             precision=precision)  # fmt: skip
     try:
         torch.manual_seed(0)
         trainer.rollout()

@@ -15,10 +15,10 @@ Prints, from one run on one machine:
      imports), per storage: memory, mmap building its cache, mmap re-opening it (and LeRobotDataset with
      `--big_lerobot`).
 
-    python eval/bench_pretrain_data.py [--device=cuda] [--num_workers=N] [--threads=N] [--big_frames=0]
+    python -m eval.bench_pretrain_data [--device=cuda] [--num_workers=N] [--threads=N] [--big_frames=0]
 
 The script runs unchanged on a GPU machine (`--device=cuda`). Everything it writes goes to a temporary
-folder (or `--work`, kept), the column caches included.
+folder (or `--work`, kept), the column caches included; a temporary one is removed when the run succeeds.
 """
 
 from __future__ import annotations
@@ -32,15 +32,15 @@ import resource
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from eval.runs import BIN, REPO_ROOT, offline_env, work_folder, write_flat_buffer
+
 REPO_ID = "local/bench_pretrain"
-OBS_DIM, ACT_DIM = 39, 4
 
 
 def make_dataset(root: Path, frames: int, tasks: int, length: int, seed: int = 0) -> Path:
@@ -50,18 +50,8 @@ def make_dataset(root: Path, frames: int, tasks: int, length: int, seed: int = 0
     buffers = root.parent / f"{root.name}_buffers"
     buffers.mkdir(parents=True)
     rng = np.random.default_rng(seed)
-    per_task = frames // tasks
     for t in range(tasks):
-        dones = np.zeros(per_task, np.float32)
-        dones[length - 1 :: length] = 1
-        np.savez(
-            buffers / f"task{t:02d}.npz",
-            observations=rng.normal(size=(per_task, OBS_DIM)).astype(np.float32),
-            actions=rng.uniform(-1, 1, (per_task, ACT_DIM)).astype(np.float32),
-            rewards=rng.normal(size=per_task).astype(np.float32),
-            dones=dones,
-            success=(rng.random(per_task) < 0.1).astype(np.float32),
-        )
+        write_flat_buffer(buffers / f"task{t:02d}.npz", rng, frames // tasks, length)
     convert(ConvertConfig(format="flat", input=str(buffers), repo_id=REPO_ID, root=root, progress=False))
     shutil.rmtree(buffers)
     return root
@@ -203,15 +193,9 @@ def train_steps_per_s(
 
 
 def bench_training(root: Path, work: Path, args) -> None:
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_DATASETS_OFFLINE": "1",
-        "WANDB_MODE": "disabled",
-        "OMP_NUM_THREADS": str(args.threads),
-    }
+    env = offline_env(OMP_NUM_THREADS=str(args.threads))
     fast_cmd = [sys.executable, "-m", "lerobot_sodp.scripts.train"]
-    lerobot_cmd = [str(Path(sys.executable).parent / "lerobot-train")]
+    lerobot_cmd = [str(BIN / "lerobot-train")]
     print(f"training: device {args.device}, {args.threads} torch thread(s), num_workers={args.num_workers}")
     for batch in args.batch_sizes:
         model = model_only_steps_per_s(root, batch, args.model_steps, args.device)
@@ -273,11 +257,11 @@ def bench_big(work: Path, args) -> None:
     labels = ["memory", "mmap (builds its cache)", "mmap (cache built)", "LeRobotDataset"]
     header = ["open s", "peak RSS MB", "of which the dataset", "items/s"]
     print(f"{'storage':26s} {header[0]:>8s} {header[1]:>12s} {header[2]:>21s} {header[3]:>10s}")
-    env = {**os.environ, "LEROBOT_SODP_CACHE": str(work / "column_cache"), "HF_DATASETS_OFFLINE": "1"}
+    env = offline_env(LEROBOT_SODP_CACHE=str(work / "column_cache"))
     for storage, label in zip(cases, labels):
         res = subprocess.run(
-            [sys.executable, __file__, "--_probe", str(root), storage],
-            capture_output=True, text=True, env=env, check=False,
+            [sys.executable, "-m", __spec__.name, "--_probe", str(root), storage],
+            capture_output=True, text=True, env=env, check=False, cwd=REPO_ROOT,
         )  # fmt: skip
         if res.returncode != 0:
             raise RuntimeError(f"probe {storage} failed:\n{res.stderr[-3000:]}")
@@ -311,21 +295,16 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
-    work = args.work or Path(tempfile.mkdtemp(prefix="bench_pretrain_data_"))
-    work.mkdir(parents=True, exist_ok=True)
-    os.environ["LEROBOT_SODP_CACHE"] = str(work / "column_cache")
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.machine()
     print(f"machine: {device_name}, {os.cpu_count()} cores, python {platform.python_version()}, "
           f"torch {torch.__version__}\n")  # fmt: skip
-    try:
+    with work_folder(args.work, "bench_pretrain_data_") as work:
+        os.environ["LEROBOT_SODP_CACHE"] = str(work / "column_cache")
         root = make_dataset(work / "demo", args.frames, tasks=4, length=150)
         bench_items(root, args.lerobot_items, args.fast_items)
         bench_training(root, work, args)
         if args.big_frames:
             bench_big(work, args)
-    finally:
-        if args.work is None:
-            shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -1,12 +1,13 @@
 """Does the fine-tuner's final evaluation agree with lerobot-eval on the same checkpoint?
 
-    .venv/bin/python eval/eval_agreement.py --work=eval/results/cpu-small/work
+    .venv/bin/python -m eval.eval_agreement --work=eval/results/cpu-small/work
 
-For every finished fine-tune step of an `eval/reproduce.py` work folder that has a finished lerobot-eval of
-its checkpoint: the last in-loop evaluation (metrics.csv's `eval_success_rate` over `eval_episodes`) against
-lerobot-eval's `pc_success`, their difference, and whether it is within 2 standard errors of a difference of
-two binomial rates (sqrt(p(1-p)/n_a + p(1-p)/n_b) at their pooled p). The two use different episode seeds,
-so agreement means "the same policy quality within sampling noise", not equal numbers.
+For every finished fine-tune step of a reproduction's work folder (`python -m eval.reproduce`) that has a
+finished lerobot-eval of its checkpoint: the last in-loop evaluation (metrics.csv's `eval_success_rate` over
+`eval_episodes`) against lerobot-eval's `pc_success`, their difference, and whether it is within 2 standard
+errors of a difference of two binomial rates (sqrt(p(1-p)/n_a + p(1-p)/n_b) at their pooled p). The two use
+different episode seeds, so agreement means "the same policy quality within sampling noise", not equal
+numbers.
 """
 
 from __future__ import annotations
@@ -58,7 +59,9 @@ def within_two_se(p: dict) -> tuple[float, bool]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, required=True, help="an eval/reproduce.py work folder")
+    ap.add_argument(
+        "--work", type=Path, required=True, help="a reproduction's work folder (eval/results/<preset>/work)"
+    )
     args = ap.parse_args(argv)
     found = pairs(args.work)
     if not found:

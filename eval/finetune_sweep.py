@@ -1,6 +1,6 @@
 """Fine-tune settings or regularisers side by side, over tasks and seeds, scored by lerobot-eval.
 
-    .venv/bin/python eval/finetune_sweep.py --policy_path=CKPT --tasks=reach-v3,drawer-close-v3 \
+    .venv/bin/python -m eval.finetune_sweep --policy_path=CKPT --tasks=reach-v3,drawer-close-v3 \
         --seeds=0,1,2 --arm 'bc=--finetune.reg=bc' --arm 'none=--finetune.reg=none' \
         --arm 'bc_only=--finetune.reg=bc --finetune.objective=bc_only' \
         --results_dir=eval/results/rl_finetune [--total_env_steps=150000] [-- flags for every run]
@@ -19,21 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from reproduce_lib.render import fmt_cell, md_table  # noqa: E402
-from reproduce_lib.steps import Step, read_done, run_steps, step_dir  # noqa: E402
-from reproduce_lib.verdicts import compare, mean_std  # noqa: E402
-
-from lerobot_sodp.finetune.metrics import read_metrics  # noqa: E402
-
-BIN = Path(sys.executable).parent
+from eval.reproduce_lib.figures import aligned, mean_with_band, success_figure
+from eval.reproduce_lib.markdown import fmt_cell, md_table, mean_over_tasks
+from eval.reproduce_lib.steps import Step, read_done, run_steps, step_dir
+from eval.reproduce_lib.verdicts import compare
+from eval.runs import BIN, offline_env
+from lerobot_sodp.finetune.metrics import read_metrics
 
 
 def parse_arm(spec: str) -> tuple[str, list[str]]:
@@ -44,14 +40,8 @@ def parse_arm(spec: str) -> tuple[str, list[str]]:
 
 
 def run_env() -> dict[str, str]:
-    return {
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-        "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-        "WANDB_MODE": "disabled",
-        "HF_HUB_OFFLINE": "1",
-        "HF_DATASETS_OFFLINE": "1",
-    }
+    """Every run offline, one OpenMP/MKL thread (two runs share the 2 cores)."""
+    return offline_env(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
 def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path) -> Step:
@@ -127,50 +117,27 @@ def collect_results(args, arms: dict[str, list[str]], work: Path) -> dict:
 
 
 def plot_curves(results: dict, tasks: list[str], out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+    """curve_<task>.png: in-training evaluation success against env steps per arm, mean over seeds."""
     paths = []
     for task in tasks:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for arm, per_task in results["curves"].items():
-            seeds = list(per_task.get(task, {}).values())
-            if not seeds:
-                continue
-            n = min(len(c) for c in seeds)
-            xs = np.array([p[0] for p in seeds[0][:n]])
-            ys = np.array([[p[1] for p in c[:n]] for c in seeds])
-            line = ax.plot(xs, ys.mean(0), "o-", label=f"{arm} ({len(seeds)} seeds)")[0]
-            if len(seeds) > 1:
-                ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
-        ax.set_xlabel("fine-tune env steps")
-        ax.set_ylabel("success % (in-training evaluation)")
-        ax.set_ylim(-2, 102)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
-        ax.set_title(f"{task}: mean over seeds, band = min..max")
-        fig.tight_layout()
         path = out_dir / f"curve_{task}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        title = f"{task}: mean over seeds, band = min..max"
+        legend = {"loc": "upper left", "fontsize": 8}
+        with success_figure(path, title, "fine-tune env steps", size=(6, 4),
+                            ylabel="success % (in-training evaluation)", legend=legend) as ax:  # fmt: skip
+            for arm, per_task in results["curves"].items():
+                seeds = list(per_task.get(task, {}).values())
+                if seeds:
+                    mean_with_band(ax, *aligned(seeds), label=f"{arm} ({len(seeds)} seeds)")
         paths.append(path)
     return paths
-
-
-def _mean_over_tasks(numbers: dict[str, list[float]], tasks: list[str]) -> str:
-    if not all(numbers.get(t) for t in tasks):
-        return "-"
-    return f"{sum(mean_std(numbers[t])[0] for t in tasks) / len(tasks):.1f}"
 
 
 def write_report(args, arms: dict[str, list[str]], common: list[str], results: dict, out_dir: Path) -> Path:
     tasks = args.tasks
     header = ["arm", *tasks, "mean", "change from pre-trained"]
     pre = results["pretrained"]
-    rows = [["pre-trained", *[fmt_cell(pre.get(t)) for t in tasks], _mean_over_tasks(pre, tasks), ""]]
+    rows = [["pre-trained", *[fmt_cell(pre.get(t)) for t in tasks], mean_over_tasks(pre, tasks), ""]]
     for arm in arms:
         nums = results["arms"][arm]
         cells = []
@@ -180,8 +147,8 @@ def write_report(args, arms: dict[str, list[str]], common: list[str], results: d
             if "bc_only" in arm and no_op:
                 cell += f" (no-op: regulariser never applied, seeds {','.join(no_op)})"
             cells.append(cell)
-        mean = _mean_over_tasks(nums, tasks)
-        base = _mean_over_tasks(pre, tasks)
+        mean = mean_over_tasks(nums, tasks)
+        base = mean_over_tasks(pre, tasks)
         change = f"{float(mean) - float(base):+.1f}" if "-" not in (mean, base) else "-"
         rows.append([arm, *cells, mean, change])
     names = list(arms)

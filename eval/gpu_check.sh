@@ -4,8 +4,9 @@
 #
 #     bash eval/gpu_check.sh            # from the repository root of a checkout; builds .venv if missing
 #
-# The planner it benchmarks is a 30-step lerobot-train checkpoint on a generated dataset: compute does not
-# depend on the weights. Record what it prints in eval/README.md ("GPU check").
+# The planner it benchmarks is a 30-step lerobot-train checkpoint on generated buffers
+# (eval.runs.build_planner, reused when $OUT has one): compute does not depend on the weights. Record what it
+# prints in eval/README.md ("GPU check").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-/tmp/gpu_check}"
@@ -19,21 +20,8 @@ export MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=
   nproc
 } | tee "$OUT/machine.txt"
 
-PLANNER="$OUT/planner/checkpoints/last/pretrained_model"
-if [ ! -d "$PLANNER" ]; then
-  "$PY" - "$OUT" <<'PYEOF'
-import subprocess, sys
-from pathlib import Path
-sys.path.insert(0, "tests")
-from helpers import make_state_dataset, sodp_train_args
-
-out = Path(sys.argv[1])
-data = make_state_dataset(out / "data", repo_id="local/gpu_check")
-args = sodp_train_args("local/gpu_check", data, out / "planner")
-exe = Path(sys.executable).parent / args[0]
-subprocess.run([str(exe), *args[1:]], check=True, capture_output=True)
-PYEOF
-fi
+PLANNER="$("$PY" -c 'import sys; from pathlib import Path; from eval.runs import build_planner
+print(build_planner(Path(sys.argv[1]), steps=30))' "$OUT/planner")"
 
 run() {  # name, time limit in seconds, command...
   local name=$1 limit=$2; shift 2
@@ -45,9 +33,9 @@ run() {  # name, time limit in seconds, command...
     tail -15 "$OUT/$name.log" | tee -a "$OUT/summary.txt"
   fi
 }
-run bench_finetune 200 "$PY" eval/bench_finetune.py --policy_path="$PLANNER" --device=cuda --n_envs=16 \
+run bench_finetune 200 "$PY" -m eval.bench_finetune --policy_path="$PLANNER" --device=cuda --n_envs=16 \
   --torch_threads=2 --repeats=2 --previous
-run bench_pretrain_data 150 "$PY" eval/bench_pretrain_data.py --device=cuda --threads=4 --num_workers=4 \
+run bench_pretrain_data 150 "$PY" -m eval.bench_pretrain_data --device=cuda --threads=4 --num_workers=4 \
   --big_frames=0 --reference_steps=0
-run bench_policy 90 "$PY" eval/bench_policy.py --device=cuda --quick
+run bench_policy 90 "$PY" -m eval.bench_policy --device=cuda --quick
 echo "written: $OUT/summary.txt and one log per benchmark"

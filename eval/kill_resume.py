@@ -1,6 +1,6 @@
 """Hard kills: SIGKILL our long-running commands at random moments, rerun them the documented way, compare.
 
-    python eval/kill_resume.py [--kills=12] [--seed=0] [--parts=finetune,convert,collect] [--work=DIR]
+    python -m eval.kill_resume [--kills=12] [--seed=0] [--parts=finetune,convert,collect] [--work=DIR]
 
 1. `lerobot-sodp-finetune` (a planner pre-trained here by `lerobot-train` on converted buffers, fine-tuned on
    `sodp_toy_target`, saving every iteration): an uninterrupted reference run, then the same command killed
@@ -31,147 +31,19 @@ import random
 import shutil
 import signal
 import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "WANDB_MODE": "disabled"}
+from eval.procs import alive, cpu_ticks, descendants, env_workers, switches
+from eval.runs import BIN, build_planner, offline_env, run, work_folder, write_flat_buffer
+
 CKPT_FILES = ("pretrained_model/config.json", "pretrained_model/model.safetensors", "training_state")
 TRAIN_ENVS = 4  # --finetune.n_envs of the killed fine-tune (its first TRAIN_ENVS env workers train)
 
 
-# ---- process helpers -------------------------------------------------------------------------------------
-
-
-def descendants(pid: int) -> list[int]:
-    """Every live descendant of `pid` (from /proc's children lists)."""
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for task in Path(f"/proc/{p}/task").iterdir():
-                kids = (task / "children").read_text().split()
-                out.extend(int(k) for k in kids)
-                todo.extend(int(k) for k in kids)
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-    return sorted(set(out))
-
-
-def _stat(pid: int) -> list[str]:
-    """/proc/<pid>/stat fields from the state on (field 3), or [] for a process that is gone."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (FileNotFoundError, ProcessLookupError):
-        return []
-
-
-def env_workers(pid: int) -> list[int]:
-    """The async env workers of fine-tune process `pid`, oldest first: the forkserver's children (the
-    forkserver is the child whose command line runs multiprocessing.forkserver)."""
-    for child in descendants(pid):
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        if b"multiprocessing.forkserver" in cmdline:
-            workers = [w for w in descendants(child) if _stat(w)]
-            return sorted(workers, key=lambda w: int(_stat(w)[19]))  # field 22: start time
-    return []
-
-
-def switches(pid: int) -> int:
-    """Context switches of `pid` so far: an env worker blocked waiting for its next command makes none, one
-    that steps makes several per step (its IPC), however cheap the env's own CPU time."""
-    try:
-        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
-    except (FileNotFoundError, ProcessLookupError):
-        return 0
-    return sum(int(line.split()[1]) for line in lines if line.split(":")[0].endswith("ctxt_switches"))
-
-
-def cpu_ticks(pid: int) -> int:
-    fields = _stat(pid)
-    return int(fields[11]) + int(fields[12]) if len(fields) > 12 else 0  # utime + stime
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    fields = _stat(pid)
-    return bool(fields) and fields[0] != "Z"
-
-
-def run(cmd: list[str], log: Path, timeout: float = 1800) -> None:
-    with open(log, "a") as f:
-        res = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=ENV, timeout=timeout)
-    if res.returncode != 0:
-        raise SystemExit(f"{cmd[0]} failed (exit {res.returncode}); see {log}")
-
-
 # ---- 1. fine-tune ----------------------------------------------------------------------------------------
-
-
-def build_planner(work: Path) -> Path:
-    """Flat buffers -> lerobot-sodp-convert -> 200 lerobot-train steps: a 39-d state, 4-d action planner."""
-    ckpt = work / "pretrain" / "checkpoints" / "last" / "pretrained_model"
-    if ckpt.exists():
-        return ckpt
-    rng = np.random.default_rng(0)
-    buffers = work / "buffers"
-    buffers.mkdir(parents=True, exist_ok=True)
-    n = 20 * 50
-    dones = np.zeros(n, np.float32)
-    dones[49::50] = 1
-    obs = rng.normal(size=(n, 39)).astype(np.float32)
-    np.savez(
-        buffers / "toy.npz",
-        observations=obs,
-        actions=np.clip(0.5 + 0.1 * rng.normal(size=(n, 4)), -1, 1).astype(np.float32),
-        rewards=rng.normal(size=n).astype(np.float32),
-        dones=dones,
-    )
-    data = work / "data"
-    log = work / "pretrain.log"
-    run(
-        [
-            str(BIN / "lerobot-sodp-convert"),
-            "--format=flat",
-            f"--input={buffers}",
-            "--repo_id=local/kill",
-            f"--root={data}",
-            "--progress=false",
-            "--overwrite=true",
-        ],
-        log,
-    )
-    shutil.rmtree(work / "pretrain", ignore_errors=True)
-    run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=sodp",
-            "--dataset.repo_id=local/kill",
-            f"--dataset.root={data}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            "--steps=200",
-            "--batch_size=32",
-            "--save_freq=200",
-            "--log_freq=100",
-            "--env_eval_freq=0",
-            "--num_workers=0",
-            "--wandb.enable=false",
-            f"--output_dir={work / 'pretrain'}",
-        ],
-        log,
-    )
-    return ckpt
 
 
 def finetune_cmd(planner: Path, out: Path, seed: int, resume: bool = False) -> list[str]:
@@ -292,7 +164,7 @@ def finetune_part(work: Path, kills: int, rng: random.Random, seed: int) -> dict
             finetune_cmd(planner, out, seed, resume=attempt > 0),
             stdout=log_file,
             stderr=subprocess.STDOUT,
-            env=ENV,
+            env=offline_env(),
         )
         attempt += 1
         if len(events) == kills:
@@ -372,7 +244,7 @@ def dataset_part(name: str, cmd: list[str], root: Path, kills: int, rng: random.
     events = []
     log_file = log.open("a")
     for k in range(kills):
-        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=ENV)
+        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=offline_env())
         delay = rng.uniform(0.2, 1.0) * clean_s
         time.sleep(delay)
         finished = proc.poll() is not None
@@ -417,16 +289,7 @@ def convert_part(work: Path, kills: int, rng: random.Random) -> dict:
         buffers.mkdir(parents=True)
         g = np.random.default_rng(1)
         for t in range(4):
-            n = 100 * 500
-            dones = np.zeros(n, np.float32)
-            dones[499::500] = 1
-            np.savez(
-                buffers / f"task{t}.npz",
-                observations=g.normal(size=(n, 39)).astype(np.float32),
-                actions=g.uniform(-1, 1, (n, 4)).astype(np.float32),
-                rewards=g.normal(size=n).astype(np.float32),
-                dones=dones,
-            )
+            write_flat_buffer(buffers / f"task{t}.npz", g, 100 * 500, 500, success_share=None)
     root = work / "convert_out" / "ds"
     cmd = [
         str(BIN / "lerobot-sodp-convert"),
@@ -520,20 +383,17 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="kept; default a temporary folder")
     args = ap.parse_args()
     rng = random.Random(args.seed)
-    work = args.work or Path(tempfile.mkdtemp(prefix="kill_resume_"))
-    work.mkdir(parents=True, exist_ok=True)
     parts = args.parts.split(",")
     results = {}
-    if "finetune" in parts:
-        results["finetune"] = finetune_part(work, args.kills, rng, args.seed)
-    if "convert" in parts:
-        results["convert"] = convert_part(work, max(5, args.kills // 2), rng)
-    if "collect" in parts:
-        results["collect"] = collect_part(work, max(5, args.kills // 2), rng)
-    (work / "kill_resume.json").write_text(json.dumps(results, indent=2))
-    print(report(results))
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
+    with work_folder(args.work, "kill_resume_") as work:
+        if "finetune" in parts:
+            results["finetune"] = finetune_part(work, args.kills, rng, args.seed)
+        if "convert" in parts:
+            results["convert"] = convert_part(work, max(5, args.kills // 2), rng)
+        if "collect" in parts:
+            results["collect"] = collect_part(work, max(5, args.kills // 2), rng)
+        (work / "kill_resume.json").write_text(json.dumps(results, indent=2))
+        print(report(results))
 
 
 if __name__ == "__main__":

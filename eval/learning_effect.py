@@ -1,6 +1,6 @@
 """The learning effect of SODP fine-tuning: reg=bc vs reg=none from one pre-trained planner.
 
-    .venv/bin/python eval/learning_effect.py --dataset_root=DATA --dataset_repo_id=local/suboptimal \
+    .venv/bin/python -m eval.learning_effect --dataset_root=DATA --dataset_repo_id=local/suboptimal \
         --tasks=reach-v3,drawer-close-v3 --output_dir=outputs/learning_effect [--policy_path=CKPT] \
         [--total_env_steps=150000] [-- --finetune.lr=1e-4 ...]
 
@@ -21,44 +21,27 @@ import tempfile
 import time
 from pathlib import Path
 
+from eval.runs import BIN, REPO_ROOT, make_finetuner, offline_env
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-BIN = Path(sys.executable).parent
 
 
 def pretrained_success(policy_path: Path, task: str, n_episodes: int, seed: int) -> float:
-    from lerobot.configs.policies import PreTrainedConfig
-
-    from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
-    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.trainer import Finetuner
-
-    policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=["--device=cpu"])
-    policy.pretrained_path = policy_path
+    """The fine-tuner's own deterministic evaluation of the pre-trained planner on `task`."""
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = FinetunePipelineConfig(
-            env=MetaworldStateEnvConfig(task=task),
-            policy=policy,
-            finetune=FinetuneConfig(n_envs=2, reg="none", n_eval_episodes=n_episodes, n_init_episodes=0),
-            output_dir=Path(tmp) / "probe",
-            seed=seed,
-        )
-        trainer = Finetuner(cfg)
+        trainer = make_finetuner(policy_path, task, Path(tmp) / "probe", seed=seed, n_envs=2, reg="none",
+                                 n_eval_episodes=n_episodes, n_init_episodes=0)  # fmt: skip
         try:
             return trainer.evaluate()["eval_success_rate"]
         finally:
             trainer.close()
 
 
-def run_env() -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
-
-
 def pretrain(args, out: Path) -> Path:
     cmd = [
         str(BIN / "lerobot-train"),
-        "--config_path="
-        + str(Path(__file__).resolve().parents[1] / "policies" / "sodp_metaworld_state.json"),
+        f"--config_path={REPO_ROOT / 'policies' / 'sodp_metaworld_state.json'}",
         f"--dataset.repo_id={args.dataset_repo_id}",
         f"--dataset.root={args.dataset_root}",
         "--policy.device=cpu",
@@ -69,7 +52,9 @@ def pretrain(args, out: Path) -> Path:
         f"--output_dir={out / 'pretrain'}",
     ]
     with open(out / "pretrain.log", "w") as log:
-        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=run_env(), check=True)
+        subprocess.run(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=offline_env(OMP_NUM_THREADS="1"), check=True
+        )
     return out / "pretrain" / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -119,7 +104,11 @@ def main() -> None:
             "--policy.device=cpu", f"--seed={args.seed}", f"--output_dir={run}", *extra,
         ]  # fmt: skip
         log = open(out / f"ft_{task}_{reg}.log", "w")  # noqa: SIM115 (closed with the process below)
-        procs[reg] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=run_env()), log, run)
+        procs[reg] = (
+            subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=offline_env(OMP_NUM_THREADS="1")),
+            log,
+            run,
+        )
     results = {}
     for reg, (proc, log, run) in procs.items():
         code = proc.wait()

@@ -1,7 +1,7 @@
 """Render a few Adroit point clouds per task to PNG, so a user can see what the policy sees.
 
-    python eval/render_pointclouds.py                  # eval/pointclouds/{door,hammer,pen}.png
-    python eval/render_pointclouds.py --tasks door --point_dim 6 --out_dir /tmp/pc
+    python -m eval.render_pointclouds                  # eval/pointclouds/{door,hammer,pen}.png
+    python -m eval.render_pointclouds --tasks door --point_dim 6 --out_dir /tmp/pc
 
 Each PNG shows the task's camera image next to the (N, 3) world-frame point clouds of a few steps of one
 random-action episode (matplotlib 3-D scatter, coloured by height, or by the points' RGB with --point_dim 6).

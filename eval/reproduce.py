@@ -1,6 +1,6 @@
 """Reproduce SODP's claims at CPU scale with our own CLIs.
 
-    python eval/reproduce.py --preset=cpu-small [--tables=main,forgetting,quality,lambda,transfer] [--dry_run]
+    python -m eval.reproduce --preset=cpu-small [--tables=main,quality,lambda,transfer,forgetting] [--dry_run]
 
 One command, six stages, each a subprocess of a real CLI:
 1. `lerobot-sodp-collect --behavior=sac` per task (SAC's whole replay buffer is kept);
@@ -22,7 +22,8 @@ datasets, checkpoints, logs) go to `eval/results/<preset>/work/`, git-ignored. E
 recorded in the ledger `eval/results/<preset>/steps/<name>/` (its compact outputs, and the multi-task planner
 and its data): with `--commit` each entry is committed as it lands, so a fresh clone continues the run from
 the repository alone (`eval/reproduce_lib/ledger.py`). Presets and their budgets:
-`eval/reproduce_lib/presets.py`.
+`eval/reproduce_lib/presets.py`; the tables, each with its steps, results and report section:
+`eval/reproduce_lib/tables/`.
 """
 
 from __future__ import annotations
@@ -35,36 +36,15 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from reproduce_lib.executors import make_executor  # noqa: E402
-from reproduce_lib.ledger import Ledger  # noqa: E402
-from reproduce_lib.plan import TABLES, Plan, build_plan  # noqa: E402
-from reproduce_lib.presets import CORE_VARIANTS, PRESETS, Preset  # noqa: E402
-from reproduce_lib.report import rewrite_report, write_report  # noqa: E402
-from reproduce_lib.results import RESULTS, read_results  # noqa: E402
-from reproduce_lib.steps import Step, read_done, restore_finished, run_steps, step_dir  # noqa: E402
-from reproduce_lib.verdicts import Verdict, compare, ordering_verdicts  # noqa: E402
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-__all__ = [
-    "PRESETS",
-    "TABLES",
-    "Plan",
-    "Preset",
-    "Step",
-    "Verdict",
-    "build_plan",
-    "compare",
-    "hold_work_lock",
-    "main",
-    "ordering_verdicts",
-    "read_done",
-    "rewrite_report",
-    "run_steps",
-    "step_dir",
-    "write_report",
-]
+from eval.reproduce_lib.executors import make_executor
+from eval.reproduce_lib.ledger import Ledger
+from eval.reproduce_lib.plan import Plan
+from eval.reproduce_lib.presets import CORE_VARIANTS, PRESETS
+from eval.reproduce_lib.report import rewrite_report, write_report
+from eval.reproduce_lib.results import RESULTS, read_results
+from eval.reproduce_lib.steps import Step, read_done, restore_finished, run_steps
+from eval.reproduce_lib.tables import TABLES, build_plan
+from eval.runs import REPO_ROOT
 
 
 def hold_work_lock(work: Path):
@@ -77,7 +57,7 @@ def hold_work_lock(work: Path):
     except BlockingIOError:
         fh.close()
         raise SystemExit(
-            f"reproduce.py: another eval/reproduce.py is running on {work} (it holds {work / '.lock'}); "
+            f"eval.reproduce: another reproduction is running on {work} (it holds {work / '.lock'}); "
             "wait for it or stop it (Ctrl-C / kill: it stops its steps) before starting again."
         ) from None
     return fh
@@ -103,7 +83,7 @@ def parse_tables(spec: str) -> tuple[str, ...]:
     wanted = {t.strip() for t in spec.split(",") if t.strip()} | {"main"}
     unknown = sorted(wanted - set(TABLES))
     if unknown:
-        raise SystemExit(f"reproduce.py: --tables: unknown {unknown}; choose from {','.join(TABLES)}")
+        raise SystemExit(f"eval.reproduce: --tables: unknown {unknown}; choose from {','.join(TABLES)}")
     return tuple(t for t in TABLES if t in wanted)
 
 
@@ -168,9 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             kept = read_results(results)
         except ValueError as e:
-            raise SystemExit(f"reproduce.py: {e}") from None
+            raise SystemExit(f"eval.reproduce: {e}") from None
         if kept["preset"] != preset.name:
-            raise SystemExit(f"reproduce.py: {saved} is of preset {kept['preset']}, not {preset.name}")
+            raise SystemExit(f"eval.reproduce: {saved} is of preset {kept['preset']}, not {preset.name}")
         print(f"no finished steps in {work}: re-rendering from {saved}")
         return _finish(rewrite_report(results), kept["status"], start)
     if args.report_only:

@@ -94,10 +94,8 @@ def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
     `no_op` never applied their regulariser."""
     import json
 
+    from eval.reproduce_lib.steps import step_dir
     from lerobot_sodp.finetune.metrics import MetricsLog, per_task_columns
-
-    sys.path.insert(0, str(REPO_ROOT / "eval"))
-    from reproduce_lib.steps import step_dir
 
     written = {}
     for s in plan.steps.values():

@@ -1,11 +1,10 @@
-"""eval/reproduce.py: every preset's plan (dry run), the step cache, and the paper-ordering verdicts.
+"""`python -m eval.reproduce`: every preset's plan (dry run), the step cache, and the paper-ordering verdicts.
 
 No CPU work: the dry runs only print commands, and the cache tests run tiny `python -c` steps.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import sys
@@ -14,28 +13,28 @@ from pathlib import Path
 import pytest
 from helpers import fabricate_step_outputs
 
+from eval import reproduce as rp
+from eval.reproduce_lib.presets import PRESETS, VARIANTS
+from eval.reproduce_lib.report import write_report
+from eval.reproduce_lib.results import read_results
+from eval.reproduce_lib.steps import Step, run_steps, step_dir
+from eval.reproduce_lib.tables import TABLES, build_plan
+from eval.reproduce_lib.tables.multitask import heldout_tasks
+from eval.reproduce_lib.verdicts import compare, ordering_verdicts
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def rp():
-    spec = importlib.util.spec_from_file_location("reproduce", REPO_ROOT / "eval" / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 ALL_TABLES = "main,transfer,forgetting,quality,lambda,adroit,multitask"
 
 
 @pytest.mark.parametrize("preset", ["smoke", "cpu-small", "gpu"])
-def test_dry_run_prints_every_command_and_writes_nothing(rp, preset, tmp_path, capsys):
+def test_dry_run_prints_every_command_and_writes_nothing(preset, tmp_path, capsys):
     out = tmp_path / "results"
     assert rp.main([f"--preset={preset}", f"--tables={ALL_TABLES}", "--dry_run", f"--results_dir={out}"]) == 0
     text = capsys.readouterr().out
     assert not out.exists()  # a dry run creates nothing
-    p = rp.PRESETS[preset]
-    plan = rp.build_plan(p, tuple(rp.TABLES), out / "work")
+    p = PRESETS[preset]
+    plan = build_plan(p, tuple(TABLES), out / "work")
     assert f"{len(plan.steps)} of {len(plan.steps)} steps would run (0 cached)" in text
     for step in plan.steps.values():
         assert f"] {step.name} (cores" in text
@@ -46,7 +45,7 @@ def test_dry_run_prints_every_command_and_writes_nothing(rp, preset, tmp_path, c
     assert f"--finetune.total_env_steps={p.ft_total_env_steps_flag}" in text
     assert "--eval.use_async_envs=false" in text and "--env.render_size=64" in text
     for variant in p.variants:
-        (reg, objective) = rp.build_plan.__globals__["VARIANTS"][variant]
+        (reg, objective) = VARIANTS[variant]
         assert any(
             f"--finetune.reg={reg}" in s.cmd
             and (objective == "ppo" or f"--finetune.objective={objective}" in s.cmd)
@@ -68,9 +67,9 @@ def test_dry_run_prints_every_command_and_writes_nothing(rp, preset, tmp_path, c
     assert "--select=first:0.3" in text and "policies/sodp_adroit_pointcloud.json" in text
 
 
-def test_cpu_small_main_plan_counts(rp, tmp_path):
-    p = rp.PRESETS["cpu-small"]
-    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+def test_cpu_small_main_plan_counts(tmp_path):
+    p = PRESETS["cpu-small"]
+    plan = build_plan(p, ("main",), tmp_path / "work")
     kinds = {k: len(plan.find(kind=k)) for k in ("sac", "data", "pretrain", "finetune", "eval")}
     # SAC: the 4 data runs and the 3 from-scratch baselines at the fine-tune budget (seed 0)
     assert p.ft_env_steps == 100_000 and p.sac_steps == 24_000
@@ -92,7 +91,7 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     assert plan.steps["ft_reach-v3_single-reach-v3_bc_seed1"].deps == (single.step,)
     # its cached planners came from lerobot-train; the other presets pre-train through the fast data path
     assert Path(plan.steps[plan.planners["multi"].step].cmd[0]).name == "lerobot-train"
-    smoke = rp.build_plan(rp.PRESETS["smoke"], ("main",), tmp_path / "smoke")
+    smoke = build_plan(PRESETS["smoke"], ("main",), tmp_path / "smoke")
     assert Path(smoke.steps[smoke.planners["multi"].step].cmd[0]).name == "lerobot-sodp-train"
     # the budget flag gives exactly ft_iterations iterations of n_envs x 500 steps
     assert p.ft_total_env_steps_flag == 99_500
@@ -106,15 +105,15 @@ def test_cpu_small_main_plan_counts(rp, tmp_path):
     assert plan.steps[multi.step].slots == 2
 
 
-def test_cpu_multitask_plan_one_run_over_four_tasks_beside_per_task_copies(rp, tmp_path):
-    p = rp.PRESETS["cpu-multitask"]
+def test_cpu_multitask_plan_one_run_over_four_tasks_beside_per_task_copies(tmp_path):
+    p = PRESETS["cpu-multitask"]
     assert (
         rp.main(["--preset=cpu-multitask", "--tables=multitask", "--dry_run", f"--results_dir={tmp_path}"])
         == 0
     )
     with pytest.raises(ValueError, match="pre-trains none"):
-        rp.build_plan(p, ("main", "transfer"), tmp_path / "work")
-    plan = rp.build_plan(p, ("main", "multitask"), tmp_path / "work")
+        build_plan(p, ("main", "transfer"), tmp_path / "work")
+    plan = build_plan(p, ("main", "multitask"), tmp_path / "work")
     assert set(plan.planners) == {"multi"}  # no single-task planners in this preset
     copies = plan.find(kind="finetune")
     assert sorted((s.meta["task"], s.meta["seed"]) for s in copies) == sorted(
@@ -131,7 +130,7 @@ def test_cpu_multitask_plan_one_run_over_four_tasks_beside_per_task_copies(rp, t
         assert (n * p.ft_iterations - 1) * p.n_envs * 500 < budget <= n * p.ft_iterations * p.n_envs * 500
         assert budget == n * p.ft_env_steps - p.n_envs * 500 // 8
     held = ("button-press-topdown-v3", "drawer-open-v3")
-    assert rp.build_plan.__globals__["heldout_tasks"](p) == held
+    assert heldout_tasks(p) == held
     # the one planner is scored on the fine-tune tasks and the held-out ones, each copy on the held-out too
     for s in runs:
         assert {e.meta["tasks"] for e in plan.find(kind="eval", model=s.name)} == {p.finetune_tasks, held}
@@ -141,14 +140,14 @@ def test_cpu_multitask_plan_one_run_over_four_tasks_beside_per_task_copies(rp, t
         type(p)(single_task_finetune=True)
 
 
-def test_multitask_report_from_finished_steps(rp, tmp_path):
+def test_multitask_report_from_finished_steps(tmp_path):
     import numpy as np
 
-    p = rp.PRESETS["cpu-multitask"]
-    plan = rp.build_plan(p, ("main", "multitask"), tmp_path / "work")
+    p = PRESETS["cpu-multitask"]
+    plan = build_plan(p, ("main", "multitask"), tmp_path / "work")
     written = fabricate_step_outputs(plan, np.random.default_rng(3))
-    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
-    text = rp.write_report(plan, tmp_path, status, elapsed_s=5.0).read_text()
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = write_report(plan, tmp_path, status, elapsed_s=5.0).read_text()
     assert "## One planner fine-tuned on several tasks at once vs per-task copies" in text
     tasks, held = list(p.finetune_tasks), ["button-press-topdown-v3", "drawer-open-v3"]
     runs = [s.name for s in plan.find(kind="finetune_multi")]
@@ -169,16 +168,16 @@ def test_multitask_report_from_finished_steps(rp, tmp_path):
     assert "2,000 env steps per multi-task run, 500 per copy (2,000 for 4 copies)" in text
     assert (tmp_path / "learning_curve_multitask.png").stat().st_size > 1000
     assert (tmp_path / "metrics" / f"{runs[0]}.csv").exists()
-    curves = rp.read_results(tmp_path)["extra"]["multitask"]["curves"]
+    curves = read_results(tmp_path)["extra"]["multitask"]["curves"]
     # the one run's curve is per task, against env steps per task (its total / 4)
     assert curves["reach-v3"][0] == [[1000.0, 25.0], [2000.0, 50.0], [3000.0, 75.0]]
 
 
-def test_presets_validate_and_match_the_project(rp):
+def test_presets_validate_and_match_the_project():
     from lerobot_sodp.envs.metaworld_config import MT10_TASKS
 
-    assert rp.PRESETS["gpu"].pretrain_tasks == MT10_TASKS
-    base = rp.PRESETS["smoke"]
+    assert PRESETS["gpu"].pretrain_tasks == MT10_TASKS
+    base = PRESETS["smoke"]
     with pytest.raises(ValueError, match="not in pretrain_tasks"):
         type(base)(finetune_tasks=("push-v3",))
     with pytest.raises(ValueError, match="unknown variants"):
@@ -193,49 +192,49 @@ def _py(code: str) -> list[str]:
     return [sys.executable, "-c", code]
 
 
-def test_cache_skips_finished_steps_and_redoes_partial_ones(rp, tmp_path):
+def test_cache_skips_finished_steps_and_redoes_partial_ones(tmp_path):
     work = tmp_path / "work"
     counter = tmp_path / "runs.txt"
     count = f"open({str(counter)!r}, 'a').write('{{}}\\n')"
-    out_a = rp.step_dir(work, "a") / "out.txt"
+    out_a = step_dir(work, "a") / "out.txt"
     steps = [
-        rp.Step("a", _py(f"{count.format('a')}; open({str(out_a)!r}, 'w').write('42')")),
-        rp.Step("b", _py(f"{count.format('b')}; assert open({str(out_a)!r}).read() == '42'"), deps=("a",)),
-        rp.Step("c", _py(f"{count.format('c')}; raise SystemExit(3)")),
-        rp.Step("d", _py(count.format("d")), deps=("c", "a")),
+        Step("a", _py(f"{count.format('a')}; open({str(out_a)!r}, 'w').write('42')")),
+        Step("b", _py(f"{count.format('b')}; assert open({str(out_a)!r}).read() == '42'"), deps=("a",)),
+        Step("c", _py(f"{count.format('c')}; raise SystemExit(3)")),
+        Step("d", _py(count.format("d")), deps=("c", "a")),
     ]
     logs: list[str] = []
-    status = rp.run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
+    status = run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
     assert status == {"a": "done", "b": "done", "c": "failed", "d": "skipped"}
     assert sorted(counter.read_text().split()) == ["a", "b", "c"]
-    done = json.loads((rp.step_dir(work, "a") / "done.json").read_text())
+    done = json.loads((step_dir(work, "a") / "done.json").read_text())
     assert done["name"] == "a" and done["wall_s"] >= 0 and done["cmd"] == steps[0].cmd
-    assert not (rp.step_dir(work, "c") / "done.json").exists()
+    assert not (step_dir(work, "c") / "done.json").exists()
     assert any("[FAILED] c (exit 3)" in line for line in logs)
 
     # rerun: finished steps are skipped, the failed one is retried (and fails again)
-    status = rp.run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
+    status = run_steps(steps, work, slots=2, log=logs.append, poll_s=0.05)
     assert status == {"a": "cached", "b": "cached", "c": "failed", "d": "skipped"}
     assert sorted(counter.read_text().split()) == ["a", "b", "c", "c"]
 
     # a folder without done.json is a crashed attempt: removed, then the step runs again
-    (rp.step_dir(work, "b") / "done.json").unlink()
-    junk = rp.step_dir(work, "b") / "partial.bin"
+    (step_dir(work, "b") / "done.json").unlink()
+    junk = step_dir(work, "b") / "partial.bin"
     junk.write_text("half written")
-    status = rp.run_steps(steps[:2], work, slots=1, log=logs.append, poll_s=0.05)
+    status = run_steps(steps[:2], work, slots=1, log=logs.append, poll_s=0.05)
     assert status == {"a": "cached", "b": "done"}
     assert not junk.exists()
     assert sorted(counter.read_text().split()) == ["a", "b", "b", "c", "c"]
 
     # a changed command makes a step stale, and whatever depends on it runs again too
     steps[0].cmd = steps[0].cmd[:-1] + [steps[0].cmd[-1] + "  # edited"]
-    status = rp.run_steps(steps[:2], work, slots=2, log=logs.append, poll_s=0.05)
+    status = run_steps(steps[:2], work, slots=2, log=logs.append, poll_s=0.05)
     assert status == {"a": "done", "b": "done"}
     assert any(line.startswith("[stale] a") for line in logs)
     assert sorted(counter.read_text().split()) == ["a", "a", "b", "b", "b", "c", "c"]
 
     # a dry run reports the cache state and runs nothing
-    status = rp.run_steps(steps, work, slots=2, dry_run=True, log=logs.append)
+    status = run_steps(steps, work, slots=2, dry_run=True, log=logs.append)
     assert status == {"a": "cached", "b": "cached", "c": "dry_run", "d": "dry_run"}
     assert sorted(counter.read_text().split()) == ["a", "a", "b", "b", "b", "c", "c"]
 
@@ -250,11 +249,12 @@ def test_sigterm_stops_the_running_steps_instead_of_orphaning_them(tmp_path):
     pid_file = tmp_path / "child.pid"
     sleeper = f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
     driver = (
-        f"import sys; sys.path.insert(0, {str(REPO_ROOT / 'eval')!r}); "
-        "from reproduce_lib.steps import Step, run_steps; "
+        "from eval.reproduce_lib.steps import Step, run_steps; "
         f"run_steps([Step('s', {_py(sleeper)!r})], {str(tmp_path / 'work')!r}, 1, log=print, poll_s=0.05)"
     )
-    orchestrator = subprocess.Popen(_py(driver), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    orchestrator = subprocess.Popen(
+        _py(driver), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT
+    )
     deadline = time.monotonic() + 60
     while not pid_file.exists() or not pid_file.read_text():
         assert time.monotonic() < deadline and orchestrator.poll() is None, orchestrator.communicate()[0]
@@ -268,11 +268,11 @@ def test_sigterm_stops_the_running_steps_instead_of_orphaning_them(tmp_path):
     assert not (tmp_path / "work" / "steps" / "s" / "done.json").exists()
 
 
-def test_a_second_invocation_on_the_same_work_folder_is_refused(rp, tmp_path):
+def test_a_second_invocation_on_the_same_work_folder_is_refused(tmp_path):
     work = tmp_path / "results" / "work"
     held = rp.hold_work_lock(work)
     try:
-        with pytest.raises(SystemExit, match="another eval/reproduce.py is running on"):
+        with pytest.raises(SystemExit, match="another reproduction is running on"):
             rp.main(["--preset=smoke", f"--results_dir={tmp_path / 'results'}"])
     finally:
         held.close()
@@ -280,14 +280,14 @@ def test_a_second_invocation_on_the_same_work_folder_is_refused(rp, tmp_path):
     again.close()
 
 
-def test_run_steps_rejects_bad_graphs(rp, tmp_path):
+def test_run_steps_rejects_bad_graphs(tmp_path):
     with pytest.raises(ValueError, match="duplicate step names"):
-        rp.run_steps([rp.Step("x", _py("")), rp.Step("x", _py(""))], tmp_path, 1)
+        run_steps([Step("x", _py("")), Step("x", _py(""))], tmp_path, 1)
     with pytest.raises(ValueError, match="unknown steps"):
-        rp.run_steps([rp.Step("x", _py(""), deps=("nope",))], tmp_path, 1)
+        run_steps([Step("x", _py(""), deps=("nope",))], tmp_path, 1)
 
 
-def test_ordering_verdicts_on_hand_made_numbers(rp):
+def test_ordering_verdicts_on_hand_made_numbers():
     main = {
         "bc": {"t1": [60, 70], "t2": [40, 50]},
         "kl": {"t1": [10, 20], "t2": [15, 25]},
@@ -296,7 +296,7 @@ def test_ordering_verdicts_on_hand_made_numbers(rp):
         "pretrained_multi": {"t1": [20.0], "t2": [30.0]},
         "pretrained_single": {"t1": [25.0], "t2": [10.0]},
     }
-    v = {x.claim: x for x in rp.ordering_verdicts(main, n_episodes=20)}
+    v = {x.claim: x for x in ordering_verdicts(main, n_episodes=20)}
     kl = v["bc > kl"]
     assert kl.holds is True and kl.diff == pytest.approx(37.5) and kl.failing_tasks == ()
     assert kl.within_noise is False and "**bc > kl: holds**" in kl.text
@@ -313,22 +313,22 @@ def test_ordering_verdicts_on_hand_made_numbers(rp):
     assert multi.holds is True and multi.diff == pytest.approx(7.5) and multi.within_noise is True
     assert multi.failing_tasks == ("t1",)
     # ties do not count as holding; a task only one side has is left out
-    tie = rp.compare("a > b", {"t1": [50.0], "t3": [90.0]}, {"t1": [50.0]}, n_episodes=20)
+    tie = compare("a > b", {"t1": [50.0], "t3": [90.0]}, {"t1": [50.0]}, n_episodes=20)
     assert tie.holds is False and tie.diff == 0 and "1 task(s)" in tie.text and "(a tie)" in tie.text
     # 0% against 0% is still uncertain after a finite evaluation
-    zero = rp.compare("a > b", {"t1": [0.0, 0.0]}, {"t1": [0.0, 0.0]}, n_episodes=2)
+    zero = compare("a > b", {"t1": [0.0, 0.0]}, {"t1": [0.0, 0.0]}, n_episodes=2)
     assert zero.within_noise is True and "2 standard errors = 0.0" not in zero.text
 
 
-def test_report_from_finished_steps(rp, tmp_path):
+def test_report_from_finished_steps(tmp_path):
     import numpy as np
 
-    p = rp.PRESETS["smoke"]
-    plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
+    p = PRESETS["smoke"]
+    plan = build_plan(p, tuple(TABLES), tmp_path / "work")
     written = fabricate_step_outputs(plan, np.random.default_rng(0))
-    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
     assert set(status.values()) == {"cached"}
-    report = rp.write_report(plan, tmp_path, status, elapsed_s=12.0)
+    report = write_report(plan, tmp_path, status, elapsed_s=12.0)
     text = report.read_text()
     multi = plan.planners["multi"]
     pre = written[f"eval_{multi.step}__all"]["reach-v3"]["pc_success"]
@@ -357,19 +357,19 @@ def test_report_from_finished_steps(rp, tmp_path):
     assert {v["claim"] for v in summary["verdicts"]} >= {"bc > kl", "SODP (bc) > BC-only"}
 
 
-def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
+def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(tmp_path):
     """BC-only with an empty target buffer trained nothing: its cell says no-op (no number) and the verdict
     leaves that task out; SODP's cell keeps its number (its PPO term ran) and is marked."""
     import dataclasses
 
     import numpy as np
 
-    p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "bc_only"))
-    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+    p = dataclasses.replace(PRESETS["smoke"], variants=("bc", "bc_only"))
+    plan = build_plan(p, ("main",), tmp_path / "work")
     no_op = ("ft_reach-v3_multi_bc_only_seed0", "ft_reach-v3_multi_bc_seed0")
     written = fabricate_step_outputs(plan, np.random.default_rng(1), no_op=no_op)
-    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
-    text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
     bc = written["eval_ft_reach-v3_multi_bc_seed0__reach-v3"]["reach-v3"]["pc_success"]
     no_op_cell = "no-op (1 of 1 finished seed: no success to imitate)"
     assert f"| BC only, no PPO (`objective=bc_only`) | {no_op_cell} | - |" in text
@@ -377,20 +377,21 @@ def test_a_regulariser_that_never_applied_is_reported_as_a_no_op(rp, tmp_path):
     assert "**SODP (bc) > BC-only: not measured**" in text
 
 
-def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
+def test_report_renders_again_from_results_json_alone(tmp_path, capsys):
     """results.json holds everything report.md shows: with the work folder, the report and the curves gone,
     the renderer and `--report_only` rebuild the same text (and the curves) from it."""
     import dataclasses
     import shutil
 
     import numpy as np
-    from reproduce_lib.render import render_report
 
-    p = dataclasses.replace(rp.PRESETS["smoke"], variants=("bc", "pretrain", "bc_only"))
-    plan = rp.build_plan(p, tuple(rp.TABLES), tmp_path / "work")
+    from eval.reproduce_lib.render import render_report
+
+    p = dataclasses.replace(PRESETS["smoke"], variants=("bc", "pretrain", "bc_only"))
+    plan = build_plan(p, tuple(TABLES), tmp_path / "work")
     fabricate_step_outputs(plan, np.random.default_rng(2), no_op=("ft_reach-v3_multi_bc_only_seed0",))
-    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
-    text = rp.write_report(plan, tmp_path, status, elapsed_s=34.5).read_text()
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = write_report(plan, tmp_path, status, elapsed_s=34.5).read_text()
     assert "no-op (1 of 1 finished seed: no success to imitate)" in text
     assert "## Adroit with point clouds" in text
     pngs = sorted(png.name for png in tmp_path.glob("learning_curve_*.png"))
@@ -399,7 +400,7 @@ def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
     for name in (*pngs, "report.md"):
         (tmp_path / name).unlink()
 
-    assert render_report(rp.read_results(tmp_path)) == text
+    assert render_report(read_results(tmp_path)) == text
     assert rp.main(["--preset=smoke", "--report_only", f"--results_dir={tmp_path}"]) == 0
     assert "re-rendering from" in capsys.readouterr().out
     assert (tmp_path / "report.md").read_text() == text
@@ -411,7 +412,7 @@ def test_report_renders_again_from_results_json_alone(rp, tmp_path, capsys):
         rp.main(["--preset=smoke", "--report_only", f"--results_dir={tmp_path}"])
 
 
-def test_core_budget_and_no_back_filling(rp, tmp_path):
+def test_core_budget_and_no_back_filling(tmp_path):
     """A ready two-core step waits for a free pair of cores, and later one-core steps do not jump ahead."""
     times = tmp_path / "times"
     times.mkdir()
@@ -422,42 +423,42 @@ def test_core_budget_and_no_back_filling(rp, tmp_path):
             f"open({str(times / name)!r}, 'w').write(f'{{t}} {{time.time()}}')"
         )
 
-    steps = [rp.Step("a", timed("a")), rp.Step("b", timed("b"), slots=2), rp.Step("c", timed("c"))]
-    status = rp.run_steps(steps, tmp_path / "work", slots=2, log=lambda _: None, poll_s=0.02)
+    steps = [Step("a", timed("a")), Step("b", timed("b"), slots=2), Step("c", timed("c"))]
+    status = run_steps(steps, tmp_path / "work", slots=2, log=lambda _: None, poll_s=0.02)
     assert set(status.values()) == {"done"}
     (a0, a1), (b0, b1), (c0, c1) = ([float(x) for x in (times / n).read_text().split()] for n in "abc")
     assert b0 >= a1  # b needs both cores: it starts after a ends
     assert c0 >= b1  # c (one core) could have run beside a, but it does not jump ahead of b
 
 
-def test_metrics_folder_holds_the_reported_runs_only(rp, tmp_path):
+def test_metrics_folder_holds_the_reported_runs_only(tmp_path):
     """A CSV of an earlier run (another variant, an older preset) does not survive the next report."""
     import numpy as np
 
-    plan = rp.build_plan(rp.PRESETS["smoke"], ("main",), tmp_path / "work")
+    plan = build_plan(PRESETS["smoke"], ("main",), tmp_path / "work")
     fabricate_step_outputs(plan, np.random.default_rng(3))
     (tmp_path / "metrics").mkdir()
     (tmp_path / "metrics" / "ft_reach-v3_multi_kl_seed7.csv").write_text("iteration\n1\n")
-    status = rp.run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
-    text = rp.write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    text = write_report(plan, tmp_path, status, elapsed_s=1.0).read_text()
     kept = sorted(p.stem for p in (tmp_path / "metrics").glob("*.csv"))
     assert kept == sorted(s.name for s in plan.find(kind="finetune"))
     assert f"metrics/` ({len(kept)} CSV files" in text
 
 
 @pytest.mark.parametrize("preset", ["cpu-small", "cpu-multitask"])
-def test_committed_reports_render_again_unchanged(rp, preset):
+def test_committed_reports_render_again_unchanged(preset):
     """The committed results.json of each run preset re-renders to its committed report.md with today's
     renderer (results.json of an earlier version lacks the newer settings)."""
-    from reproduce_lib.render import render_report
+    from eval.reproduce_lib.render import render_report
 
     folder = REPO_ROOT / "eval" / "results" / preset
-    assert render_report(rp.read_results(folder)) == (folder / "report.md").read_text()
+    assert render_report(read_results(folder)) == (folder / "report.md").read_text()
 
 
-def test_core_only_runs_the_core_comparison_and_what_it_needs(rp, tmp_path):
-    p = rp.PRESETS["cpu-small"]
-    plan = rp.build_plan(p, ("main",), tmp_path / "work")
+def test_core_only_runs_the_core_comparison_and_what_it_needs(tmp_path):
+    p = PRESETS["cpu-small"]
+    plan = build_plan(p, ("main",), tmp_path / "work")
     steps = rp.core_steps(plan)
     kinds = {
         k: [s for s in steps if s.meta["kind"] == k] for k in ("sac", "data", "pretrain", "finetune", "eval")

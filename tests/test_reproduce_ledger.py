@@ -1,4 +1,4 @@
-"""eval/reproduce.py's committed ledger and its executors: a run stopped after any step continues in a fresh
+"""The reproduction's committed ledger and its executors: a run stopped after any step continues in a fresh
 clone of the repository without redoing a finished step, stale and half-written entries are redone, the
 report renders from the ledger alone, and `--executor=ray` runs a plan on a local Ray instance.
 
@@ -15,11 +15,13 @@ from pathlib import Path
 import pytest
 from helpers import fabricate_step_outputs
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT / "eval"))
+from eval import reproduce as rp
+from eval.reproduce_lib.ledger import Ledger
+from eval.reproduce_lib.presets import MT10, PRESETS
+from eval.reproduce_lib.steps import Step, restore_finished, run_steps, step_dir, step_hashes
+from eval.reproduce_lib.tables import build_plan
 
-from reproduce_lib.ledger import Ledger  # noqa: E402
-from reproduce_lib.steps import Step, restore_finished, run_steps, step_dir, step_hashes  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 ORDER = ["a", "b", "c", "d"]
 
@@ -142,10 +144,6 @@ def test_config_hashes_do_not_depend_on_where_the_clone_lives(tmp_path):
     preset value changes the hash of the steps it reaches and only those."""
     import dataclasses
 
-    sys.path.insert(0, str(REPO_ROOT / "eval"))
-    from reproduce_lib.plan import build_plan
-    from reproduce_lib.presets import PRESETS
-
     p = PRESETS["cpu-mt10"]
     tables = ("main", "multitask", "forgetting")
     here = build_plan(p, tables, REPO_ROOT / "eval" / "results" / p.name / "work")
@@ -159,6 +157,19 @@ def test_config_hashes_do_not_depend_on_where_the_clone_lives(tmp_path):
     downstream = [n for n in h_edit if n not in h_here or h_edit[n] != h_here[n]]
     assert all(n.startswith(("pretrain_", "ft", "eval_ft", "eval_pretrain")) for n in downstream)
     assert len(downstream) == len(edited.steps) - len(sac_and_data)
+
+
+def test_the_committed_cpu_mt10_ledger_matches_todays_plan():
+    """Every entry of the committed cpu-mt10 ledger carries the config hash its step has in today's plan: a
+    change to a step's command (a flag, a path, where a script lives) would make finished steps run again."""
+    p = PRESETS["cpu-mt10"]
+    results = REPO_ROOT / "eval" / "results" / p.name
+    plan = build_plan(p, ("main", "multitask", "forgetting"), results / "work")
+    hashes = step_hashes(list(plan.steps.values()), plan.work)
+    done = (results / "steps").glob("*/done.json")
+    entries = {d.parent.name: json.loads(d.read_text())["hash"] for d in done}
+    assert entries  # the ledger is committed
+    assert {name: hashes.get(name) for name in entries} == entries
 
 
 def test_stale_and_half_written_entries_are_redone(tmp_path):
@@ -189,9 +200,8 @@ def test_the_report_renders_from_the_ledger_alone(tmp_path):
     import shutil
 
     import numpy as np
-    from reproduce_lib.plan import build_plan
-    from reproduce_lib.presets import PRESETS
-    from reproduce_lib.report import write_report
+
+    from eval.reproduce_lib.report import write_report
 
     plan = build_plan(PRESETS["smoke"], ("main", "forgetting"), tmp_path / "work")
     fabricate_step_outputs(plan, np.random.default_rng(0))
@@ -219,17 +229,8 @@ def test_the_report_renders_from_the_ledger_alone(tmp_path):
     assert "- Ledger: " in after and f"{len(steps)} finished steps" in after
 
 
-def _rp():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("reproduce", REPO_ROOT / "eval" / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_ray_executor_runs_a_tiny_plan_on_a_local_instance(tmp_path):
-    from reproduce_lib.executors import RayExecutor
+    from eval.reproduce_lib.executors import RayExecutor
 
     results = tmp_path / "results"
     counter = tmp_path / "runs.txt"
@@ -259,7 +260,6 @@ def test_ray_executor_runs_a_tiny_plan_on_a_local_instance(tmp_path):
 
 
 def test_reproduce_cli_takes_the_executor_and_ledger_flags(tmp_path, capsys):
-    rp = _rp()
     with pytest.raises(SystemExit):
         rp.main(["--preset=smoke", "--executor=slurm"])
     assert "invalid choice: 'slurm'" in capsys.readouterr().err
@@ -272,9 +272,6 @@ def test_cpu_mt10_plan_follows_its_preset():
     one planner, 3 core variants x 10 tasks x 2 seeds, one multi-task fine-tune (one seed), and forgetting
     for SODP on the 3 chosen tasks only."""
     import dataclasses
-
-    from reproduce_lib.plan import build_plan
-    from reproduce_lib.presets import MT10, PRESETS
 
     p = PRESETS["cpu-mt10"]
     plan = build_plan(p, ("main", "multitask", "forgetting"), Path("/nonexistent/work"))

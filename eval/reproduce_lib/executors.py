@@ -79,7 +79,7 @@ class RayExecutor:
             import ray
         except ImportError:
             raise SystemExit(
-                "reproduce.py: --executor=ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
+                "eval.reproduce: --executor=ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
             ) from None
         self.ray = ray
         self._owns = not ray.is_initialized()
@@ -137,4 +137,4 @@ def make_executor(kind: str, address: str | None = None, num_cpus: int | None = 
         return LocalExecutor()
     if kind == "ray":
         return RayExecutor(address, num_cpus)
-    raise SystemExit(f"reproduce.py: --executor must be local or ray, got {kind!r}")
+    raise SystemExit(f"eval.reproduce: --executor must be local or ray, got {kind!r}")

@@ -1,4 +1,4 @@
-"""Budgets of `eval/reproduce.py`: one frozen dataclass per preset, selected with `--preset=NAME`.
+"""Budgets of `python -m eval.reproduce`: one frozen dataclass per preset, selected with `--preset=NAME`.
 
 A preset fixes everything that changes the numbers (tasks, data, steps, seeds, episodes), so a report is
 reproducible from its preset name alone; the step cache keys (folder names) are derived from these values.
@@ -25,6 +25,10 @@ VARIANTS: dict[str, tuple[str, str]] = {
     "pretrain": ("pretrain", "ppo"),  # keep the pre-training loss on the pre-training data
 }
 CORE_VARIANTS = ("bc", "none", "bc_only")
+# The data selections of every preset (--select of lerobot-sodp-convert): the planner pre-trains on the first
+# half of each SAC buffer (sub-optimal); the last half is the near-optimal data of the quality table.
+MAIN_SELECT = "first:0.5"
+NEAR_OPTIMAL = "last:0.5"
 
 
 @dataclass(frozen=True)

@@ -1,19 +1,20 @@
-"""`report.md` and the files beside it, in three parts: collect, draw and copy, render.
+"""`report.md` and the files beside it, in three parts: collect, render, draw and copy.
 
 `results.collect_results` reads the finished steps' outputs into the dict written as results.json,
-`attachments` draws the learning curves from that dict and copies the metrics CSVs, and `render.render_report`
-turns the dict into report.md's text. `rewrite_report` redoes the last two from results.json alone, for a
-results folder whose work folder is gone.
+`render.render_report` turns the dict into report.md's text, the tables' `figures` draw the PNGs it links
+to from that dict, and each fine-tune run's metrics.csv is copied beside it. `rewrite_report` redoes the
+rendering and drawing from results.json alone, for a results folder whose work folder is gone.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
-from reproduce_lib.attachments import copy_metrics, plot_curves, plot_multitask
-from reproduce_lib.plan import Plan
-from reproduce_lib.render import render_report
-from reproduce_lib.results import collect_results, read_results, write_results
+from eval.reproduce_lib.plan import Plan
+from eval.reproduce_lib.render import render_report
+from eval.reproduce_lib.results import collect_results, read_results, write_results
+from eval.reproduce_lib.tables import EXTRA_TABLES, MAIN
 
 REPORT = "report.md"
 
@@ -33,8 +34,22 @@ def rewrite_report(results_dir: Path) -> Path:
 
 
 def _render(results: dict, results_dir: Path) -> Path:
-    plot_curves(results, results_dir)
-    plot_multitask(results, results_dir)
+    MAIN.figures(results, results_dir)
+    for table in EXTRA_TABLES:
+        if table.name in results["extra"]:
+            table.figures(results["extra"][table.name], results_dir)
     report = results_dir / REPORT
     report.write_text(render_report(results))
     return report
+
+
+def copy_metrics(plan: Plan, names: list[str], out_dir: Path) -> list[Path]:
+    """metrics/<step>.csv for each named fine-tune step (`results.metrics_to_copy`); CSVs of runs that are
+    not in this report (an earlier run's) are removed, so the folder matches the report."""
+    metrics_dir = Path(out_dir) / "metrics"
+    if names:
+        metrics_dir.mkdir(exist_ok=True)
+    for stale in sorted(metrics_dir.glob("*.csv")) if metrics_dir.exists() else []:
+        if stale.stem not in names:
+            stale.unlink()
+    return [Path(shutil.copyfile(plan.out(n) / "metrics.csv", metrics_dir / f"{n}.csv")) for n in names]

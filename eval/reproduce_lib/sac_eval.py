@@ -6,6 +6,10 @@
 SAC acts on `state_vector()` (what it was trained on) in `MetaworldStateEnvConfig(task=T).make_single_env()`;
 episode i resets with seed + i. The output follows lerobot-eval's `eval_info.json` layout
 (`per_group[task]["pc_success"]`), so the report reads both the same way.
+
+It runs as a script by path, never as `eval.reproduce_lib.sac_eval`: the SAC evaluation steps' commands name
+this file, and a step's command is its config hash (moving or wrapping it would make every finished one run
+again). So it imports only lerobot_sodp and third-party modules, nothing of eval.
 """
 
 from __future__ import annotations

@@ -25,11 +25,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from reproduce_lib.executors import LocalExecutor
-from reproduce_lib.ledger import Ledger, config_hash, done_record
+from eval.reproduce_lib.executors import LocalExecutor
+from eval.reproduce_lib.ledger import Ledger, config_hash, done_record
+from eval.runs import REPO_ROOT
 
 DONE = "done.json"
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass

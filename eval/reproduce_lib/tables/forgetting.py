@@ -1,0 +1,73 @@
+"""Forgetting: the main table's runs scored on the pre-training tasks they were not fine-tuned on, against
+the multi-task planner before fine-tuning.
+
+Its evaluations come last in the plan: a clone that reaches them without the (uncommitted) fine-tuned
+checkpoints runs those fine-tunes again for them.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from eval.reproduce_lib.markdown import fmt_cell, md_table
+from eval.reproduce_lib.plan import Plan
+from eval.reproduce_lib.tables.base import Table
+from eval.reproduce_lib.tables.main import main_runs
+
+
+def add_steps(plan: Plan) -> None:
+    """Each main-table run of the preset's forgetting tasks and variants on every other pre-training task."""
+    p = plan.preset
+    for run in main_runs(plan):
+        meta = run.meta
+        if p.forgetting_tasks is not None and meta["task"] not in p.forgetting_tasks:
+            continue
+        if p.forgetting_variants is not None and meta["variant"] not in p.forgetting_variants:
+            continue
+        others = tuple(t for t in p.pretrain_tasks if t != meta["task"])
+        if others:
+            plan.evaluate(run.name, plan.ft_ckpt(run.name), others, "others")
+
+
+def collect(plan: Plan) -> dict:
+    """fine-tuned-on task -> the planner's success on each other task before, and per variant the mean over
+    the other tasks per seed after."""
+    p = plan.preset
+    multi = plan.planners["multi"]
+    data = {}
+    for task in p.finetune_tasks:
+        others = [t for t in p.pretrain_tasks if t != task]
+        before = [plan.success(multi.step, t) for t in others]
+        data[task] = {"pretrained": [b for b in before if b is not None]}
+        for variant in p.variants:
+            per_seed = []
+            for s in plan.find(kind="finetune", planner="multi", variant=variant, task=task):
+                vals = [plan.success(s.name, t) for t in others]
+                if vals and all(v is not None for v in vals):
+                    per_seed.append(float(np.mean(vals)))
+            data[task][variant] = per_seed
+    return data
+
+
+def render(data: dict, p: SimpleNamespace) -> list[str]:
+    header = ["fine-tuned on", "other tasks, pre-trained", *(f"other tasks after `{v}`" for v in p.variants)]
+    rows = []
+    for task, runs in data.items():
+        others = [t for t in p.pretrain_tasks if t != task]
+        before = runs["pretrained"]
+        row = [task, f"{np.mean(before):.1f}" if len(before) == len(others) and before else "-"]
+        rows.append(row + [fmt_cell(runs[variant]) for variant in p.variants])
+    return [
+        "## Forgetting: success (%) on the other pre-training tasks",
+        "",
+        "Mean success over the pre-training tasks a model was *not* fine-tuned on, before (the multi-task "
+        "planner) and after fine-tuning on the row's task (mean ± std over seeds).",
+        "",
+        md_table(header, rows),
+        "",
+    ]
+
+
+TABLE = Table("forgetting", add_steps=add_steps, collect=collect, render=render)
