@@ -30,7 +30,7 @@ sysdeps:
 
 # Find a Python >= 3.12, < 3.14: python3.12 / python3.13 on PATH (pyenv shims that refuse to run are
 # skipped), then pyenv-installed versions. Builds .venv and installs the project editable with the dev and ray
-# extras (the test suite runs eval/reproduce.py's Ray executor on a local instance).
+# extras (the test suite runs the Ray executor of `python -m eval.reproduce` on a local instance).
 $(STAMP): pyproject.toml | sysdeps
 	@set -e; \
 	ok() { "$$1" -c 'import sys; sys.exit(0 if (3, 12) <= sys.version_info[:2] < (3, 14) else 1)' >/dev/null 2>&1; }; \
