@@ -1,7 +1,7 @@
 """Does a planner fit an env or a dataset? Checked from configs, before any env, file or weight is touched.
 
-A planner pre-trained on Meta-World's 39-d state run on Adroit (24-d hand joints, 28-d action) used to fail
-deep in the first forward pass with a bare tensor-size error, after envs were started and files written.
+A planner pre-trained on Meta-World's 39-d state and run on Adroit (24-d hand joints, 28-d action) would fail
+deep in its first forward pass with a bare tensor-size error, after envs were started and files written.
 These checks compare the planner's input and action features with what the other side provides and name
 both sides in one message.
 """
