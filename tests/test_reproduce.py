@@ -475,3 +475,16 @@ def test_core_only_runs_the_core_comparison_and_what_it_needs(tmp_path):
     names = {s.name for s in steps}
     assert all(set(s.deps) <= names for s in steps)  # every dependency is in the selection
     assert [s.name for s in steps] == [s.name for s in plan.steps.values() if s.name in names]  # plan order
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_every_multi_task_fine_tune_gives_each_task_an_env(preset, tmp_path):
+    """The fine-tuner refuses fewer envs than tasks: a multi-task run asks for at least one env per task."""
+    plan = build_plan(PRESETS[preset], ("main", "multitask"), tmp_path / "work")
+    runs = [s for s in plan.steps.values() if s.name.startswith("ftmt_")]
+    for s in runs:
+        n_tasks = len(next(a for a in s.cmd if a.startswith("--env.task=")).split("=", 1)[1].split(","))
+        n_envs = int(next(a for a in s.cmd if a.startswith("--finetune.n_envs=")).split("=", 1)[1])
+        assert n_envs >= n_tasks, (s.name, n_envs, n_tasks)
+    if preset == "cpu-mt10":
+        assert len(runs) == 1 and "--finetune.n_envs=10" in runs[0].cmd

@@ -50,7 +50,8 @@ def finetune_multi(plan: Plan, planner: Planner, tasks: tuple[str, ...], seed: i
     envs)."""
     p = plan.preset
     name = f"ftmt_{'+'.join(tasks)}_{planner.label}_bc_seed{seed}"
-    budget = len(tasks) * p.ft_env_steps - p.n_envs * EPISODE_LENGTH // 8  # see ft_total_env_steps_flag
+    n_envs = max(p.n_envs, len(tasks))  # the fine-tuner runs every task in every iteration
+    budget = len(tasks) * p.ft_env_steps - n_envs * EPISODE_LENGTH // 8  # see ft_total_env_steps_flag
     flags = [f"--finetune.n_init_episodes={p.ft_n_init_episodes}"] if p.ft_n_init_episodes else []
     if p.ft_ddim_steps is not None:
         flags.append(f"--finetune.ddim_steps={p.ft_ddim_steps}")
@@ -59,7 +60,7 @@ def finetune_multi(plan: Plan, planner: Planner, tasks: tuple[str, ...], seed: i
         f"--policy.path={planner.ckpt}",
         f"--env.type={planner.env_type}",
         f"--env.task={','.join(tasks)}",
-        f"--finetune.n_envs={p.n_envs}",
+        f"--finetune.n_envs={n_envs}",
         f"--finetune.total_env_steps={budget}",
         "--finetune.reg=bc",
         *flags,
