@@ -60,7 +60,7 @@ def bench_add_frame(buffer: Path, root: Path, episodes: int, length: int = 500) 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m eval.bench_convert", description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=200, help="episodes (x500 steps) for the fast path")
     parser.add_argument("--baseline_episodes", type=int, default=10, help="episodes for the add_frame path")
     args = parser.parse_args()

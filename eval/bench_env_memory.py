@@ -51,7 +51,7 @@ def measure(env: str, task: str, n_envs: int, preload: bool) -> dict[str, float]
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m eval.bench_env_memory")
     ap.add_argument("--env", default="metaworld_state", choices=["metaworld_state", "adroit"])
     ap.add_argument("--task", default="reach-v3")
     ap.add_argument("--n_envs", type=int, default=4)

@@ -73,7 +73,7 @@ def measure(trainer, args) -> tuple[float, float, float, float, int]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m eval.bench_finetune")
     ap.add_argument("--policy_path", required=True)
     ap.add_argument("--task", default="reach-v3")
     ap.add_argument("--n_envs", type=int, default=8)

@@ -44,7 +44,11 @@ def slope_per_100k(steps: list[int], values: list[float]) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.bench_longrun_memory",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--env", choices=("toy", "metaworld"), default="toy")
     ap.add_argument("--env_steps", type=int, default=500_000)
     ap.add_argument("--policy_path", type=Path, default=None)

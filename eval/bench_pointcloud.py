@@ -107,7 +107,9 @@ def encoder_ms(batch: int, n_points: int, repeats: int, backward: bool) -> float
 
 def main() -> None:
     formatter = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=formatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m eval.bench_pointcloud", description=__doc__, formatter_class=formatter
+    )
     parser.add_argument("--tasks", default="door,hammer,pen")
     parser.add_argument("--steps", type=int, default=600, help="timed env steps per task and mode")
     parser.add_argument("--size", type=int, default=84, help="depth image width = height")

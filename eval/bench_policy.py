@@ -170,7 +170,9 @@ def lerobot_train_step_times(root: Path, out: Path, batch_size: int, steps: int)
 
 def main() -> None:
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m eval.bench_policy",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     parser.add_argument("--device", default="cpu", help="where the policies run (cpu, cuda)")

@@ -39,7 +39,7 @@ def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: P
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m eval.bench_precision")
     ap.add_argument("--policy_path", required=True)
     ap.add_argument("--task", default="reach-v3")
     ap.add_argument("--n_envs", type=int, default=8)

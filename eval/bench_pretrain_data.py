@@ -277,7 +277,9 @@ def main() -> None:
         print(json.dumps(probe_open(Path(sys.argv[2]), sys.argv[3])))
         return
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m eval.bench_pretrain_data",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--frames", type=int, default=15_000, help="frames of the demo-sized dataset")
     parser.add_argument("--lerobot_items", type=int, default=2_560, help="items fetched from LeRobotDataset")

@@ -58,7 +58,11 @@ def within_two_se(p: dict) -> tuple[float, bool]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.eval_agreement",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument(
         "--work", type=Path, required=True, help="a reproduction's work folder (eval/results/<preset>/work)"
     )

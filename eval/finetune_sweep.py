@@ -195,7 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     common = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.finetune_sweep",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--policy_path", required=True)
     ap.add_argument("--tasks", required=True, type=lambda s: [t for t in s.split(",") if t])
     ap.add_argument("--seeds", default="0", type=lambda s: [int(x) for x in s.split(",")])

@@ -376,7 +376,11 @@ def report(results: dict) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.kill_resume",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--kills", type=int, default=12, help="kills of the fine-tune (convert/collect: half)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--parts", default="finetune,convert,collect")

@@ -69,7 +69,9 @@ def render_task(task: str, out_dir: Path, n_frames: int, point_dim: int, seed: i
 
 def main() -> None:
     parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m eval.render_pointclouds",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--tasks", default="door,hammer,pen")
     parser.add_argument("--out_dir", type=Path, default=Path(__file__).parent / "pointclouds")

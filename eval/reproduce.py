@@ -88,7 +88,11 @@ def parse_tables(spec: str) -> tuple[str, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.reproduce",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--preset", required=True, choices=sorted(PRESETS))
     ap.add_argument("--tables", default="main", help=f"comma list of {','.join(TABLES)} (main always)")
     ap.add_argument(

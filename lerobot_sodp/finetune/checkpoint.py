@@ -119,14 +119,19 @@ def assert_finite(module: torch.nn.Module, what: str) -> None:
             raise RuntimeError(f"refusing to checkpoint: {what} weight '{name}' holds NaN/inf")
 
 
-def save_config(cfg, path: Path) -> None:
+def config_record(cfg) -> dict:
+    """The config as draccus encodes it (what `--config_path` and resume read back); a config draccus cannot
+    encode still gets a readable record."""
     try:
-        with open(path, "w") as f, draccus.config_type("json"):
-            draccus.dump(cfg, f, indent=4)
-    except Exception:  # noqa: BLE001 - a config that draccus cannot dump still gets a readable record
+        return draccus.encode(cfg)
+    except Exception:  # noqa: BLE001 - the fallback is only a record, never read back by draccus
         from dataclasses import asdict
 
-        path.write_text(json.dumps(asdict(cfg), indent=4, default=str))
+        return json.loads(json.dumps(asdict(cfg), default=str))
+
+
+def save_config(cfg, path: Path) -> None:
+    path.write_text(json.dumps(config_record(cfg), indent=4))
 
 
 def save_checkpoint(

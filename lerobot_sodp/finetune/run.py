@@ -11,7 +11,7 @@ import functools
 import logging
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -83,7 +83,7 @@ class FinetuneRun:
     eval_env: SplitVectorEnv | None = None
     eval_env_tasks: list[str] | None = None
     # ---- where the run stands
-    counters: RunCounters | None = None
+    counters: RunCounters = field(default_factory=RunCounters)
     metrics: MetricsLog | None = None
     stop_requested: bool = False
 
@@ -198,7 +198,6 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
         ),
         n_steps=n_steps, make_train_envs=make_train_envs, make_env=make_env, train_env=train_env,
         storage=RolloutStorage.allocate(n_steps, ft.n_envs, obs_shapes, chain_shape, n_ft),
-        counters=RunCounters(),
     )  # fmt: skip
     try:
         if resumed_from is not None:

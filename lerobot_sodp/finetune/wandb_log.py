@@ -1,20 +1,21 @@
 """Live logging of a fine-tune through LeRobot's own wandb logger, as lerobot-train does it.
 
 Every metrics row goes to wandb at its env step: the evaluation columns under `eval/`, the rest under
-`train/`. At each evaluation one episode per task is filmed in-process and sent as an `eval/video`, and each
-checkpoint is sent as a model artifact (unless `--wandb.disable_artifact=true`).
+`train/`. At each evaluation one deterministic episode of the first task is filmed in-process and sent as
+the `eval/video` (LeRobot's logger has one video key), and each checkpoint is sent as a model artifact
+(unless `--wandb.disable_artifact=true`).
 """
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import draccus
 import torch
+
+from lerobot_sodp.finetune.checkpoint import config_record
 
 if TYPE_CHECKING:
     from lerobot_sodp.finetune.run import FinetuneRun
@@ -42,10 +43,7 @@ class _LoggerView:
         return False
 
     def to_dict(self) -> dict:
-        try:
-            return draccus.encode(self.cfg)
-        except Exception:  # noqa: BLE001 - a config draccus cannot encode still gets a readable record
-            return json.loads(json.dumps(asdict(self.cfg), default=str))
+        return config_record(self.cfg)
 
 
 class WandbSink:
