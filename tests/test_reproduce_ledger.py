@@ -302,3 +302,42 @@ def test_cpu_mt10_plan_follows_its_preset():
     assert plan.steps["pretrain_multi_first0.5_s20000"].keep == ("out/checkpoints/last/pretrained_model",)
     assert plan.steps["data_multi_first0.5"].keep == ("out",) and plan.steps["data_multi_last0.5"].keep == ()
     assert "model.safetensors" in runs[0].provides[0] and all("checkpoints" not in k for k in runs[0].keep)
+
+
+@pytest.mark.parametrize("rerun_repeats_it", [True, False])
+def test_a_rebuilt_step_that_does_not_repeat_its_recorded_run_is_reported(tmp_path, rerun_repeats_it):
+    """A fine-tune rebuilt on other numerics is a new run: its dependents' log says so, and a rerun that
+    differs only in timing columns is not flagged."""
+    results = tmp_path / "results"
+    work = results / "work"
+    counter = tmp_path / "runs.txt"
+    csv_path = step_dir(work, "ft") / "out" / "metrics.csv"
+    ckpt = csv_path.with_name("ckpt.txt")  # what the dependent reads; the ledger does not keep it
+    # the success column follows the number of times the command ran; the timing column always differs
+    success = "1" if rerun_repeats_it else "len(open(c).read().split())"
+    code = (
+        f"import os, random; c = {str(counter)!r}; open(c, 'a').write('ft\\n'); "
+        f"os.makedirs({str(csv_path.parent)!r}, exist_ok=True); "
+        f"open({str(csv_path)!r}, 'w').write('iteration,success_rate,env_steps_per_s\\n0,%s,%f\\n' "
+        f"% ({success}, random.random())); open({str(ckpt)!r}, 'w').write('weights')"
+    )
+    read = f"open({str(ckpt)!r}).read()"
+    steps = [
+        Step("ft", [sys.executable, "-c", code], keep=("out/metrics.csv",), provides=("out/ckpt.txt",)),
+        Step("eval", [sys.executable, "-c", read], deps=("ft",)),
+    ]
+    ledger = Ledger(results / "steps", log=lambda _: None)
+    run_steps(steps[:1], work, 1, ledger=ledger, log=lambda _: None, poll_s=0.02)
+    import shutil
+
+    shutil.rmtree(work)  # a fresh clone: the ledger has ft's metrics, not the checkpoint eval reads
+    logs: list[str] = []
+    status = run_steps(steps, work, 1, ledger=ledger, log=logs.append, poll_s=0.02)
+    assert status == {"ft": "rebuilt", "eval": "done"}
+    flagged = [line for line in logs if "differ from the ledger's copy" in line]
+    marker = step_dir(work, "ft") / "rebuilt_differs.json"
+    if rerun_repeats_it:
+        assert flagged == [] and not marker.exists()
+    else:
+        assert len(flagged) == 1 and "out/metrics.csv" in flagged[0]
+        assert json.loads(marker.read_text()) == {"differs_from_ledger": ["out/metrics.csv"]}

@@ -14,6 +14,7 @@ subprocesses or Ray tasks.
 
 from __future__ import annotations
 
+import csv
 import json
 import shlex
 import shutil
@@ -30,6 +31,9 @@ from eval.reproduce_lib.ledger import Ledger, config_hash, done_record
 from eval.runs import REPO_ROOT
 
 DONE = "done.json"
+# Written into a rebuilt step's work folder when its rerun did not reproduce the ledger's kept outputs.
+REBUILT_DIFFERS = "rebuilt_differs.json"
+VOLATILE_SUFFIXES = ("_per_s",)
 
 
 @dataclass
@@ -278,6 +282,14 @@ def run_steps(
                     if name in rebuild:
                         status[name] = "rebuilt"
                         log(f"[rebuilt] {name} in {wall / 60:.1f} min (its ledger entry is kept as it was)")
+                        differs = rebuilt_differences(s, folder, ledger)
+                        if differs:
+                            _write_json(folder / REBUILT_DIFFERS, {"differs_from_ledger": differs})
+                            log(
+                                f"[rebuilt] {name}: {', '.join(differs)} differ from the ledger's copy "
+                                "(another CPU, precision or library build): its dependents read this rerun, "
+                                "not the recorded run"
+                            )
                     else:
                         status[name] = "done"
                         log(f"[done] {name} in {wall / 60:.1f} min")
@@ -311,6 +323,33 @@ def _seal(step: Step, folder: Path, done: dict, ledger: Ledger | None) -> None:
     _write_json(folder / DONE, done)
     if ledger is not None:
         ledger.record(step.name, folder, step.keep, done, _message(ledger, step.name, done))
+
+
+def _csv_without_volatile(path: Path) -> list[list[str]]:
+    """A CSV's rows without its timing columns (names ending in VOLATILE_SUFFIXES), which no rerun repeats."""
+    rows = list(csv.reader(path.read_text().splitlines()))
+    if not rows:
+        return rows
+    stable = [i for i, name in enumerate(rows[0]) if not name.endswith(VOLATILE_SUFFIXES)]
+    return [[row[i] for i in stable if i < len(row)] for row in rows]
+
+
+def rebuilt_differences(step: Step, folder: Path, ledger: Ledger | None) -> list[str]:
+    """The kept CSV and JSON files of a rebuilt step that its rerun did not reproduce (timing columns aside).
+
+    A rerun repeats a run only on the same numerics: `--finetune.precision=auto` is bf16 on one CPU and fp32
+    on another, so a fine-tune rebuilt elsewhere is a new run of the same config, and what its dependents
+    measure is that run's, not the recorded one's."""
+    if ledger is None:
+        return []
+    readers = {".csv": _csv_without_volatile, ".json": lambda path: json.loads(path.read_text())}
+    differs = []
+    for rel in step.keep:
+        old, new = ledger.folder(step.name) / rel, folder / rel
+        read = readers.get(old.suffix)
+        if read is not None and old.is_file() and new.is_file() and read(old) != read(new):
+            differs.append(rel)
+    return differs
 
 
 def _write_json(path: Path, record: dict) -> None:

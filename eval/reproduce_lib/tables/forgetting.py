@@ -2,7 +2,9 @@
 the multi-task planner before fine-tuning.
 
 Its evaluations come last in the plan: a clone that reaches them without the (uncommitted) fine-tuned
-checkpoints runs those fine-tunes again for them.
+checkpoints runs those fine-tunes again for them. On other numerics (another CPU: bf16 or fp32 under
+`--finetune.precision=auto`) such a rerun is a new run of the same config; the run log says so
+(`rebuilt_differences` in eval/reproduce_lib/steps.py).
 """
 
 from __future__ import annotations
