@@ -302,6 +302,8 @@ def test_cpu_mt10_plan_follows_its_preset():
     assert plan.steps["pretrain_multi_first0.5_s20000"].keep == ("out/checkpoints/last/pretrained_model",)
     assert plan.steps["data_multi_first0.5"].keep == ("out",) and plan.steps["data_multi_last0.5"].keep == ()
     assert "model.safetensors" in runs[0].provides[0] and all("checkpoints" not in k for k in runs[0].keep)
+    # except the multi-task fine-tune's: it costs as much as the per-task runs together
+    assert plan.find(kind="finetune_multi")[0].keep[-1] == "out/checkpoints/last/pretrained_model"
 
 
 @pytest.mark.parametrize("rerun_repeats_it", [True, False])

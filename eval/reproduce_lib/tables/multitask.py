@@ -12,7 +12,7 @@ import numpy as np
 from eval.reproduce_lib.figures import aligned, success_figure
 from eval.reproduce_lib.markdown import fmt_cell, md_table, mean_over_tasks
 from eval.reproduce_lib.outputs import finetune_numbers, last_metrics_row, metrics_csv, run_curve, wall
-from eval.reproduce_lib.plan import Plan, Planner
+from eval.reproduce_lib.plan import CKPT, Plan, Planner
 from eval.reproduce_lib.presets import EPISODE_LENGTH, Preset
 from eval.reproduce_lib.steps import Step
 from eval.reproduce_lib.tables.base import Table
@@ -73,9 +73,11 @@ def finetune_multi(plan: Plan, planner: Planner, tasks: tuple[str, ...], seed: i
         *p.extra_finetune_args,
     ]
     meta = {"kind": "finetune_multi", "tasks": tasks, "planner": planner.label, "seed": seed}
-    return plan.add(
-        Step(name, cmd, deps=(planner.step,), env=plan.env(), meta=meta, **plan.finetune_outputs())
-    )
+    outputs = plan.finetune_outputs()
+    # the run costs as much as all per-task runs together: its checkpoint is committed with the ledger, so
+    # an evaluation left for a later machine does not mean running it again
+    outputs["keep"] = (*outputs["keep"], CKPT)
+    return plan.add(Step(name, cmd, deps=(planner.step,), env=plan.env(), meta=meta, **outputs))
 
 
 # ---------------------------------------------------------------- results
