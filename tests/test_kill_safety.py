@@ -1,14 +1,21 @@
 """What a SIGKILL at any moment can leave behind, and how the next run reads it (eval/kill_resume.py drives
 the real commands; these are the pieces it relies on, in isolation)."""
 
+import json
 import subprocess
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
 from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
-from lerobot_sodp.finetune.checkpoint import check_start, point_last_at, save_checkpoint
+from lerobot_sodp.finetune.checkpoint import (
+    check_start,
+    config_record,
+    point_last_at,
+    save_checkpoint,
+    save_config,
+)
 from lerobot_sodp.finetune.metrics import COLUMNS, MetricsLog, read_metrics
 
 
@@ -162,3 +169,22 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(tmp_path
     fresh.resume = False
     with pytest.raises(FileExistsError, match=r"--output_dir=.*run exists and is not empty; pass --resume"):
         check_start(fresh)
+
+
+@dataclass
+class _Encodable:
+    steps: int = 3
+    root: Path = Path("data")
+
+
+@dataclass
+class _NotJsonAfterEncoding:
+    steps: int = 3
+    blob: bytes = field(default=b"\x00raw")
+
+
+def test_config_record_is_draccus_encoding_and_falls_back_when_json_cannot_hold_it(tmp_path):
+    """A config whose draccus encoding is not JSON (bytes) still gets a config.json, never a crash at save."""
+    assert config_record(_Encodable()) == {"steps": 3, "root": "data"}
+    save_config(_NotJsonAfterEncoding(), tmp_path / "config.json")
+    assert json.loads((tmp_path / "config.json").read_text()) == {"steps": 3, "blob": "b'\\x00raw'"}

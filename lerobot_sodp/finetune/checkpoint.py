@@ -123,7 +123,8 @@ def config_record(cfg) -> dict:
     """The config as draccus encodes it (what `--config_path` and resume read back); a config draccus cannot
     encode still gets a readable record."""
     try:
-        return draccus.encode(cfg)
+        # draccus encodes some values (bytes) that JSON cannot hold: the round-trip puts those on the fallback
+        return json.loads(json.dumps(draccus.encode(cfg)))
     except Exception:  # noqa: BLE001 - the fallback is only a record, never read back by draccus
         from dataclasses import asdict
 
