@@ -348,6 +348,12 @@ def test_report_from_finished_steps(tmp_path):
     assert f"| SODP fine-tuned (`reg=bc`) | {door_ft:.1f} | {door_ft:.1f} |" in text
     assert "**SODP > the pre-trained planner on Adroit: " in text
     assert "**bc > pretrain: " in text and "**bc > kl: not measured**" in text
+    # forgetting: the other task's score, and beside it the scored checkpoint's own task against the main
+    # table's (a rerun of the fine-tune would show two different numbers)
+    scored = written["eval_ft_reach-v3_multi_bc_seed0__all"]
+    row = next(line for line in text.splitlines() if line.startswith("| reach-v3 |") and " / " in line)
+    assert f"| {scored['drawer-close-v3']['pc_success']:.1f} |" in row
+    assert f"| {scored['reach-v3']['pc_success']:.0f} / {bc:.0f} |" in row
     # 4 episodes per buffer, the halves 2 each
     assert "| reach-v3 | 4 ep, 2,000 tr," in text and "| 2 ep, 1,000 tr," in text
     assert (tmp_path / "learning_curve_reach-v3.png").stat().st_size > 1000

@@ -285,18 +285,21 @@ def test_cpu_mt10_plan_follows_its_preset():
     runs = plan.find(kind="finetune")
     assert len(runs) == 60 and {s.meta["variant"] for s in runs} == {"bc", "none", "bc_only"}
     assert [s.meta["seed"] for s in plan.find(kind="finetune_multi")] == [0]
-    forgetting = [n for n in names if n.endswith("__others")]
+    forgetting = [n for n in names if n.startswith("eval_ft_") and n.endswith("__all")]
     assert sorted(forgetting) == sorted(
-        f"eval_ft_{t}_multi_bc_seed{s}__others"
+        f"eval_ft_{t}_multi_bc_seed{s}__all"
         for t in ("reach-v3", "drawer-close-v3", "window-open-v3")
         for s in (0, 1)
     )
-    assert all(len(plan.steps[n].meta["tasks"]) == 9 for n in forgetting)
+    # the 9 other tasks, and the fine-tuned task first: its score shows whether the checkpoint is a rerun
+    for n in forgetting:
+        tasks, run = plan.steps[n].meta["tasks"], plan.steps[n].meta["model"]
+        assert len(set(tasks)) == 10 and tasks[0] == plan.steps[run].meta["task"]
     # without the preset's restrictions: every main run is evaluated on the others, and the SAC row is a
     # separate 100k-step run per task
     loose = dataclasses.replace(p, forgetting_tasks=None, forgetting_variants=None, sac_baseline_steps=None)
     loose_plan = build_plan(loose, ("main", "forgetting"), Path("/nonexistent/work"))
-    assert sum(n.endswith("__others") for n in loose_plan.steps) == 60
+    assert sum(n.startswith("eval_ft_") and n.endswith("__all") for n in loose_plan.steps) == 60
     assert {s.meta["steps"] for s in loose_plan.find(kind="sac")} == {40_000, 100_000}
     # the ledger keeps the planner and its data, not the fine-tuned checkpoints or the SAC buffers
     assert plan.steps["pretrain_multi_first0.5_s20000"].keep == ("out/checkpoints/last/pretrained_model",)

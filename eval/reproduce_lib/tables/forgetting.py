@@ -4,17 +4,21 @@ the multi-task planner before fine-tuning.
 Its evaluations come last in the plan: a clone that reaches them without the (uncommitted) fine-tuned
 checkpoints runs those fine-tunes again for them. On other numerics (another CPU: bf16 or fp32 under
 `--finetune.precision=auto`) such a rerun is a new run of the same config; the run log says so
-(`rebuilt_differences` in eval/reproduce_lib/steps.py).
+(`rebuilt_differences` in eval/reproduce_lib/steps.py). So each evaluation scores the fine-tuned task too,
+and the table shows that score beside the main table's: the two agree when the scored checkpoint is the
+main table's run, and differ when it is a rerun.
 """
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
 
 from eval.reproduce_lib.markdown import fmt_cell, md_table
-from eval.reproduce_lib.plan import Plan
+from eval.reproduce_lib.plan import Plan, eval_info_path
+from eval.reproduce_lib.steps import step_dir
 from eval.reproduce_lib.tables.base import Table
 from eval.reproduce_lib.tables.main import main_runs
 
@@ -30,7 +34,19 @@ def add_steps(plan: Plan) -> None:
             continue
         others = tuple(t for t in p.pretrain_tasks if t != meta["task"])
         if others:
-            plan.evaluate(run.name, plan.ft_ckpt(run.name), others, "others")
+            plan.evaluate(run.name, plan.ft_ckpt(run.name), (meta["task"], *others), "all")
+
+
+def _scored(plan: Plan, run: str, tasks: list[str]) -> list[float | None]:
+    """pc_success of `run` on `tasks` from its forgetting evaluation (the checkpoint scored there, which is
+    a rerun when the fine-tune was rebuilt), None where it has not run."""
+    for s in plan.find(kind="eval", model=run):
+        if s.name.endswith("__all"):
+            info = eval_info_path(step_dir(plan.work, s.name))
+            if (step_dir(plan.work, s.name) / "done.json").exists() and info is not None:
+                groups = json.loads(info.read_text())["per_group"]
+                return [float(groups[t]["pc_success"]) if t in groups else None for t in tasks]
+    return [None] * len(tasks)
 
 
 def collect(plan: Plan) -> dict:
@@ -44,32 +60,47 @@ def collect(plan: Plan) -> dict:
         before = [plan.success(multi.step, t) for t in others]
         data[task] = {"pretrained": [b for b in before if b is not None]}
         for variant in p.variants:
-            per_seed = []
+            per_seed, own = [], []
             for s in plan.find(kind="finetune", planner="multi", variant=variant, task=task):
-                vals = [plan.success(s.name, t) for t in others]
+                mine, *vals = _scored(plan, s.name, [task, *others])
                 if vals and all(v is not None for v in vals):
                     per_seed.append(float(np.mean(vals)))
+                    own.append((mine, plan.success(s.name, task)))
             data[task][variant] = per_seed
+            data[task][f"{variant}/own"] = own
     return data
 
 
 def render(data: dict, p: SimpleNamespace) -> list[str]:
-    header = ["fine-tuned on", "other tasks, pre-trained", *(f"other tasks after `{v}`" for v in p.variants)]
+    header = ["fine-tuned on", "other tasks, pre-trained"]
+    for v in p.variants:
+        header += [f"other tasks after `{v}`", f"own task: scored checkpoint / main table (`{v}`)"]
     rows = []
     for task, runs in data.items():
         others = [t for t in p.pretrain_tasks if t != task]
         before = runs["pretrained"]
         row = [task, f"{np.mean(before):.1f}" if len(before) == len(others) and before else "-"]
-        rows.append(row + [fmt_cell(runs[variant]) for variant in p.variants])
+        for variant in p.variants:
+            own = runs.get(f"{variant}/own", [])
+            pairs = ", ".join(f"{_pct(mine)} / {_pct(main)}" for mine, main in own)
+            row += [fmt_cell(runs[variant]), pairs or "-"]
+        rows.append(row)
     return [
         "## Forgetting: success (%) on the other pre-training tasks",
         "",
         "Mean success over the pre-training tasks a model was *not* fine-tuned on, before (the multi-task "
-        "planner) and after fine-tuning on the row's task (mean ± std over seeds).",
+        "planner) and after fine-tuning on the row's task (mean ± std over seeds). Beside it, per seed, the "
+        "scored checkpoint's success on its own task and the main table's: they differ when the fine-tune "
+        "was run again for this table (a clone without the fine-tuned checkpoints, on other numerics), "
+        "and then the row measures that rerun.",
         "",
         md_table(header, rows),
         "",
     ]
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
 
 
 TABLE = Table("forgetting", add_steps=add_steps, collect=collect, render=render)

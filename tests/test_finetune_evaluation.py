@@ -1,0 +1,67 @@
+"""The fine-tuner's in-loop evaluation is lerobot-eval's protocol: on the same env seeds and the same initial
+noise, LeRobot's own `eval_policy` (on the vector env our env configs give lerobot-eval) scores every
+episode the same. What remains between the two numbers is which noise is drawn: the in-loop evaluation
+fixes it per seed, lerobot-eval draws it fresh."""
+
+import pytest
+import torch
+from helpers import make_cfg
+from lerobot.envs.factory import make_env_pre_post_processors
+from lerobot.scripts.lerobot_eval import eval_policy
+
+from lerobot_sodp.envs.vector import make_eval_envs
+from lerobot_sodp.finetune.evaluation import evaluate
+from lerobot_sodp.finetune.run import build_run
+
+
+def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pretrained, tmp_path):
+    # no success ends an episode early: every episode runs its 8 steps in both loops (lerobot-eval's return
+    # would otherwise count one step of the next episode)
+    cfg = make_cfg(
+        pretrained, tmp_path / "run", n_envs=4, n_eval_episodes=8, n_eval_envs=4,
+        env_kwargs={"success_distance": 0.0},
+    )  # fmt: skip
+    run = build_run(cfg)
+    try:
+        in_loop = evaluate(run)
+        policy, n_envs, seed = run.policy, 4, cfg.seed + 1_000_000
+        shape = (policy.config.horizon, policy.config.action_feature.shape[0])
+        # the in-loop noise: a generator seeded with each round's first episode seed, one draw per chunk
+        rounds = iter(range(seed, seed + 8, n_envs))
+        state = {}
+        own_reset, own_chunk = policy.reset, policy.predict_action_chunk
+
+        def reset():
+            own_reset()
+            state["gen"] = torch.Generator().manual_seed(next(rounds))
+
+        def chunk(batch, noise=None):
+            return own_chunk(batch, noise=torch.randn((n_envs, *shape), generator=state["gen"]))
+
+        policy.reset, policy.predict_action_chunk = reset, chunk
+        env = make_eval_envs(cfg.env, n_envs, use_async=False)[cfg.env.task_names()[0]][0]
+        env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=policy.config)
+        with torch.no_grad():
+            info = eval_policy(
+                env, policy, env_pre, env_post, run.preprocessor, run.postprocessor, 8, start_seed=seed
+            )
+        env.close()
+        episodes = info["per_episode"]
+        assert [e["seed"] for e in episodes] == list(range(seed, seed + 8))
+        assert in_loop["eval_episodes"] == 8
+        assert in_loop["eval_success_rate"] == 0.0 == sum(e["success"] for e in episodes)
+        # returns are continuous (negative distances): equal means the same actions in every episode
+        mean_return = sum(e["sum_reward"] for e in episodes) / 8
+        assert in_loop["eval_return"] == pytest.approx(mean_return, rel=1e-5)
+        # fresh noise (what lerobot-eval itself draws) gives other episodes
+        policy.reset, policy.predict_action_chunk = own_reset, own_chunk
+        torch.manual_seed(0)
+        env = make_eval_envs(cfg.env, n_envs, use_async=False)[cfg.env.task_names()[0]][0]
+        with torch.no_grad():
+            fresh = eval_policy(
+                env, policy, env_pre, env_post, run.preprocessor, run.postprocessor, 8, start_seed=seed
+            )
+        env.close()
+        assert sum(e["sum_reward"] for e in fresh["per_episode"]) / 8 != pytest.approx(mean_return, rel=1e-3)
+    finally:
+        run.close()
