@@ -44,13 +44,19 @@ def add_steps(plan: Plan) -> None:
             plan.evaluate(s.name, plan.ft_ckpt(s.name), held_out, "heldout")
 
 
+def multi_envs(preset: Preset, n_tasks: int) -> int:
+    """Envs of the multi-task run: the preset's, or one per task (the fine-tuner runs every task in every
+    iteration)."""
+    return max(preset.n_envs, n_tasks)
+
+
 def finetune_multi(plan: Plan, planner: Planner, tasks: tuple[str, ...], seed: int) -> str:
     """One SODP (`reg=bc`) run over all `tasks` at once, with the env-step budget of len(tasks) per-task
     runs (the same number of iterations per task; each iteration gives every task n_envs / len(tasks)
     envs)."""
     p = plan.preset
     name = f"ftmt_{'+'.join(tasks)}_{planner.label}_bc_seed{seed}"
-    n_envs = max(p.n_envs, len(tasks))  # the fine-tuner runs every task in every iteration
+    n_envs = multi_envs(p, len(tasks))
     budget = len(tasks) * p.ft_env_steps - n_envs * EPISODE_LENGTH // 8  # see ft_total_env_steps_flag
     flags = [f"--finetune.n_init_episodes={p.ft_n_init_episodes}"] if p.ft_n_init_episodes else []
     if p.ft_ddim_steps is not None:
@@ -171,15 +177,20 @@ def render(data: dict, p: SimpleNamespace) -> list[str]:
         [f"one planner on all {n} tasks (`--env.task={','.join(tasks)}`, {n * p.ft_env_steps:,} env steps)",
          *(fmt_cell(data["one"].get(t)) for t in tasks), mean_over_tasks(data["one"], tasks)],
     ]  # fmt: skip
+    envs = multi_envs(p, n)
+    own = tuple(getattr(p, "multitask_seeds", None) or p.seeds)
+    one_planner_seeds = (
+        "" if own == tuple(p.seeds) else f" (the one planner: seed {', '.join(map(str, own))})"
+    )
     lines = [
         "## One planner fine-tuned on several tasks at once vs per-task copies",
         "",
         f"Success (%) from lerobot-eval ({p.eval_episodes} episodes per task) after fine-tuning the "
         f"multi-task planner: a separate copy per task, or one run over all {n} tasks with the same total "
-        f"env-step budget ({p.ft_iterations * n} iterations of {p.n_envs} envs, each task on "
-        f"{p.n_envs // n} of them per iteration; per-task target buffers, advantages standardised per "
+        f"env-step budget ({n * p.ft_env_steps // (envs * EPISODE_LENGTH)} iterations of {envs} envs, each "
+        f"task on {envs // n} of them per iteration; per-task target buffers, advantages standardised per "
         "task, no task id). "
-        f"Mean ± std over seeds {', '.join(map(str, p.seeds))}.",
+        f"Mean ± std over seeds {', '.join(map(str, p.seeds))}{one_planner_seeds}.",
         "",
         md_table(["model", *tasks, "mean"], rows),
         "",
