@@ -37,11 +37,12 @@ def add_steps(plan: Plan) -> None:
             plan.evaluate(run.name, plan.ft_ckpt(run.name), (meta["task"], *others), "all")
 
 
-def _scored(plan: Plan, run: str, tasks: list[str]) -> list[float | None]:
-    """pc_success of `run` on `tasks` from its forgetting evaluation (the checkpoint scored there, which is
-    a rerun when the fine-tune was rebuilt), None where it has not run."""
+def _scored(plan: Plan, run: str, tasks: list[str], label: str) -> list[float | None]:
+    """pc_success on `tasks` from the finished evaluation of `run` labelled `label` ("all": this table's,
+    whose checkpoint is a rerun when the fine-tune was rebuilt; the task itself: the main table's), None
+    where it has not run."""
     for s in plan.find(kind="eval", model=run):
-        if s.name.endswith("__all"):
+        if s.name.endswith(f"__{label}"):
             info = eval_info_path(step_dir(plan.work, s.name))
             if (step_dir(plan.work, s.name) / "done.json").exists() and info is not None:
                 groups = json.loads(info.read_text())["per_group"]
@@ -62,10 +63,10 @@ def collect(plan: Plan) -> dict:
         for variant in p.variants:
             per_seed, own = [], []
             for s in plan.find(kind="finetune", planner="multi", variant=variant, task=task):
-                mine, *vals = _scored(plan, s.name, [task, *others])
+                mine, *vals = _scored(plan, s.name, [task, *others], "all")
                 if vals and all(v is not None for v in vals):
                     per_seed.append(float(np.mean(vals)))
-                    own.append((mine, plan.success(s.name, task)))
+                    own.append((mine, _scored(plan, s.name, [task], task)[0]))
             data[task][variant] = per_seed
             data[task][f"{variant}/own"] = own
     return data
