@@ -298,7 +298,7 @@ class Plan:
             f"--seed={p.eval_seed}",
             f"--output_dir={self.out(name)}",
         ]
-        meta = {"kind": "eval", "model": model_step, "tasks": tasks, "ddim_steps": ddim_steps}
+        meta = {"kind": "eval", "model": model_step, "tasks": tasks, "ddim_steps": ddim_steps, "label": label}
         return self.add(Step(name, cmd, deps=(model_step,), env=self.env(), meta=meta, gpus=self.gpus(0.25),
                              keep=(EVAL_SUMMARY,), summarize=write_eval_summary))  # fmt: skip
 
@@ -319,11 +319,13 @@ class Plan:
         return self.add(Step(name, cmd, deps=(sac_step,), env=self.env(), meta=meta, keep=(EVAL_SUMMARY,),
                              summarize=write_eval_summary))  # fmt: skip
 
-    def success(self, model_step: str, task: str, ddim_steps: int | None = None) -> float | None:
+    def success(
+        self, model_step: str, task: str, ddim_steps: int | None = None, label: str | None = None
+    ) -> float | None:
         """pc_success of `model_step` on `task` from the first finished evaluation that covers it (at its own
-        DDIM steps, or at `ddim_steps`)."""
+        DDIM steps, or at `ddim_steps`; only the evaluation labelled `label` when given)."""
         for s in self.find(kind="eval", model=model_step):
-            if s.meta.get("ddim_steps") != ddim_steps:
+            if s.meta.get("ddim_steps") != ddim_steps or label not in (None, s.meta.get("label")):
                 continue
             if task not in s.meta["tasks"]:
                 continue

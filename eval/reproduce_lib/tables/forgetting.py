@@ -11,14 +11,12 @@ main table's run, and differ when it is a rerun.
 
 from __future__ import annotations
 
-import json
 from types import SimpleNamespace
 
 import numpy as np
 
 from eval.reproduce_lib.markdown import fmt_cell, md_table
-from eval.reproduce_lib.plan import Plan, eval_info_path
-from eval.reproduce_lib.steps import step_dir
+from eval.reproduce_lib.plan import Plan
 from eval.reproduce_lib.tables.base import Table
 from eval.reproduce_lib.tables.main import main_runs
 
@@ -37,19 +35,6 @@ def add_steps(plan: Plan) -> None:
             plan.evaluate(run.name, plan.ft_ckpt(run.name), (meta["task"], *others), "all")
 
 
-def _scored(plan: Plan, run: str, tasks: list[str], label: str) -> list[float | None]:
-    """pc_success on `tasks` from the finished evaluation of `run` labelled `label` ("all": this table's,
-    whose checkpoint is a rerun when the fine-tune was rebuilt; the task itself: the main table's), None
-    where it has not run."""
-    for s in plan.find(kind="eval", model=run):
-        if s.name.endswith(f"__{label}"):
-            info = eval_info_path(step_dir(plan.work, s.name))
-            if (step_dir(plan.work, s.name) / "done.json").exists() and info is not None:
-                groups = json.loads(info.read_text())["per_group"]
-                return [float(groups[t]["pc_success"]) if t in groups else None for t in tasks]
-    return [None] * len(tasks)
-
-
 def collect(plan: Plan) -> dict:
     """fine-tuned-on task -> the planner's success on each other task before, and per variant the mean over
     the other tasks per seed after."""
@@ -63,10 +48,11 @@ def collect(plan: Plan) -> dict:
         for variant in p.variants:
             per_seed, own = [], []
             for s in plan.find(kind="finetune", planner="multi", variant=variant, task=task):
-                mine, *vals = _scored(plan, s.name, [task, *others], "all")
+                # "all": this table's evaluation, whose checkpoint is a rerun when the fine-tune was rebuilt
+                mine, *vals = (plan.success(s.name, t, label="all") for t in [task, *others])
                 if vals and all(v is not None for v in vals):
                     per_seed.append(float(np.mean(vals)))
-                    own.append((mine, _scored(plan, s.name, [task], task)[0]))
+                    own.append((mine, plan.success(s.name, task, label=task)))
             data[task][variant] = per_seed
             data[task][f"{variant}/own"] = own
     return data
