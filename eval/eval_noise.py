@@ -14,14 +14,16 @@ The spread over the noise arms is what the draw of the initial noise alone moves
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterable
 
 import torch
 
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.envs.split_calls import SplitVectorEnv
 from lerobot_sodp.envs.vector import make_eval_envs
-from lerobot_sodp.finetune.evaluation import evaluate_policy
+from lerobot_sodp.finetune.evaluation import chunk_noise, evaluate_policy
 from lerobot_sodp.finetune.rollout import ObservationAdapter
 from lerobot_sodp.finetune.run import _make_env
 
@@ -45,34 +47,42 @@ def load(policy_path: str, ddim_steps: int | None):
     return policy, pre, post
 
 
+@contextlib.contextmanager
+def in_loop_noise(policy, n_envs: int, first_seeds: Iterable[int]):
+    """Feed `policy` the in-loop evaluation's noise under LeRobot's eval_policy: at each rollout's reset a
+    generator seeded with the next of `first_seeds`, one `chunk_noise` draw per planned chunk."""
+    own_reset, own_chunk = policy.reset, policy.predict_action_chunk
+    seeds, state = iter(first_seeds), {}
+
+    def reset():
+        own_reset()
+        state["gen"] = torch.Generator().manual_seed(next(seeds))
+
+    def chunk(batch, noise=None):
+        return own_chunk(batch, noise=chunk_noise(state["gen"], n_envs, policy.config))
+
+    policy.reset, policy.predict_action_chunk = reset, chunk
+    try:
+        yield
+    finally:
+        policy.reset, policy.predict_action_chunk = own_reset, own_chunk
+
+
 def lerobot_success(policy, pre, post, env_cfg, task, n_envs, n_episodes, seed, noise_offset) -> float:
     """LeRobot's eval_policy; `noise_offset` None draws fresh noise, else the in-loop noise shifted by it."""
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy
 
-    own_reset, own_chunk = policy.reset, policy.predict_action_chunk
-    if noise_offset is not None:
-        shape = (policy.config.horizon, policy.config.action_feature.shape[0])
-        rounds = iter(range(seed, seed + n_episodes, n_envs))
-        state = {}
-
-        def reset():
-            own_reset()
-            state["gen"] = torch.Generator().manual_seed(next(rounds) + noise_offset)
-
-        def chunk(batch, noise=None):
-            return own_chunk(batch, noise=torch.randn((n_envs, *shape), generator=state["gen"]))
-
-        policy.reset, policy.predict_action_chunk = reset, chunk
+    rounds = range(seed + (noise_offset or 0), seed + (noise_offset or 0) + n_episodes, n_envs)
+    noise = contextlib.nullcontext() if noise_offset is None else in_loop_noise(policy, n_envs, rounds)
     env = make_eval_envs(env_cfg, n_envs, use_async=False)[task][0]
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     try:
         torch.manual_seed(seed)
-        with torch.no_grad():
+        with noise, torch.no_grad():
             info = eval_policy(env, policy, env_pre, env_post, pre, post, n_episodes, start_seed=seed)
     finally:
         env.close()
-        policy.reset, policy.predict_action_chunk = own_reset, own_chunk
     return float(info["aggregated"]["pc_success"])
 
 

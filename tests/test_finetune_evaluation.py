@@ -9,6 +9,7 @@ from helpers import make_cfg
 from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.scripts.lerobot_eval import eval_policy
 
+from eval.eval_noise import in_loop_noise
 from lerobot_sodp.envs.vector import make_eval_envs
 from lerobot_sodp.finetune.evaluation import evaluate
 from lerobot_sodp.finetune.run import build_run
@@ -25,23 +26,10 @@ def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pr
     try:
         in_loop = evaluate(run)
         policy, n_envs, seed = run.policy, 4, cfg.seed + 1_000_000
-        shape = (policy.config.horizon, policy.config.action_feature.shape[0])
-        # the in-loop noise: a generator seeded with each round's first episode seed, one draw per chunk
-        rounds = iter(range(seed, seed + 8, n_envs))
-        state = {}
-        own_reset, own_chunk = policy.reset, policy.predict_action_chunk
-
-        def reset():
-            own_reset()
-            state["gen"] = torch.Generator().manual_seed(next(rounds))
-
-        def chunk(batch, noise=None):
-            return own_chunk(batch, noise=torch.randn((n_envs, *shape), generator=state["gen"]))
-
-        policy.reset, policy.predict_action_chunk = reset, chunk
         env = make_eval_envs(cfg.env, n_envs, use_async=False)[cfg.env.task_names()[0]][0]
         env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=policy.config)
-        with torch.no_grad():
+        # the in-loop noise: a generator seeded with each round's first episode seed, one draw per chunk
+        with in_loop_noise(policy, n_envs, range(seed, seed + 8, n_envs)), torch.no_grad():
             info = eval_policy(
                 env, policy, env_pre, env_post, run.preprocessor, run.postprocessor, 8, start_seed=seed
             )
@@ -54,7 +42,6 @@ def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pr
         mean_return = sum(e["sum_reward"] for e in episodes) / 8
         assert in_loop["eval_return"] == pytest.approx(mean_return, rel=1e-5)
         # fresh noise (what lerobot-eval itself draws) gives other episodes
-        policy.reset, policy.predict_action_chunk = own_reset, own_chunk
         torch.manual_seed(0)
         env = make_eval_envs(cfg.env, n_envs, use_async=False)[cfg.env.task_names()[0]][0]
         with torch.no_grad():

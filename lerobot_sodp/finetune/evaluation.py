@@ -39,7 +39,6 @@ def evaluate_policy(
     n_envs = vec.num_envs
     env_tasks = env_tasks or [""] * n_envs
     tasks = list(dict.fromkeys(env_tasks))
-    shape = (cfg.horizon, cfg.action_feature.shape[0])
     successes: dict[str, list[bool]] = {t: [] for t in tasks}
     returns: dict[str, list[float]] = {t: [] for t in tasks}
     done = 0
@@ -50,8 +49,7 @@ def evaluate_policy(
         active = np.ones(n_envs, dtype=bool)
         while active.any():
             policy.reset()
-            noise = torch.randn((n_envs, *shape), generator=generator).to(policy.config.device)
-            chunk = policy.predict_action_chunk(adapter(raw), noise=noise)
+            chunk = policy.predict_action_chunk(adapter(raw), noise=chunk_noise(generator, n_envs, cfg))
             raw, _, _, _, info = vec.step(postprocessor(chunk).cpu().numpy(), timeout)
             for e in np.flatnonzero(active & info["episode_done"]):
                 successes[env_tasks[e]].append(bool(info["episode_success"][e]))
@@ -65,6 +63,12 @@ def evaluate_policy(
     if len(tasks) > 1:
         out.update({f"eval_success_rate/{t}": r for t, r in rate.items()})
     return out
+
+
+def chunk_noise(generator: torch.Generator, n_envs: int, config) -> torch.Tensor:
+    """The initial DDIM noise of one chunk per env, drawn from the evaluation round's generator."""
+    shape = (n_envs, config.horizon, config.action_feature.shape[0])
+    return torch.randn(shape, generator=generator).to(config.device)
 
 
 def evaluate(run: FinetuneRun, final: bool = False) -> dict[str, float]:
