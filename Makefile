@@ -57,8 +57,10 @@ $(STAMP): pyproject.toml | sysdeps
 demo: $(STAMP) sysdeps
 	$(PY) -m lerobot_sodp.scripts.demo
 
+# One worker per core, at most 4: most tests spend their time starting LeRobot subprocesses on one core.
+# `loadgroup` keeps the files that share an expensive module fixture (a lerobot-train run) on one worker.
 test: $(STAMP) sysdeps
-	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q
+	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q -n auto --maxprocesses=4 --dist loadgroup
 
 # Every command of the README, verbatim and in order, at tiny budgets (a slow test: several minutes).
 test-readme: $(STAMP) sysdeps

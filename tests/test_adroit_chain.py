@@ -1,4 +1,4 @@
-"""Issue 4 acceptance on Adroit point clouds: lerobot-sodp-collect -> lerobot-train -> lerobot-eval."""
+"""Adroit point clouds end to end: lerobot-sodp-collect -> lerobot-train -> lerobot-eval -> fine-tune."""
 
 from __future__ import annotations
 

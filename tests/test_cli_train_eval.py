@@ -7,6 +7,9 @@ import json
 import pytest
 from helpers import make_state_dataset, run_cli, sodp_train_args
 
+# One xdist worker for the whole file under `make test`: its tests share one lerobot-train checkpoint.
+pytestmark = pytest.mark.xdist_group("cli_train_eval")
+
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):

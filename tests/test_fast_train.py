@@ -12,6 +12,9 @@ from safetensors.torch import load_file
 
 from lerobot_sodp.data.loading.columns import CACHE_ENV
 
+# One xdist worker for the whole file under `make test`: its tests share one pair of lerobot-train runs.
+pytestmark = pytest.mark.xdist_group("fast_train")
+
 FAST = "lerobot_sodp.scripts.train"
 
 

@@ -270,7 +270,7 @@ def test_reproduce_cli_takes_the_executor_and_ledger_flags(tmp_path, capsys):
 def test_cpu_mt10_plan_follows_its_preset():
     """10 SAC data runs that are also the SAC row (evaluated right after them, no separate baseline runs),
     one planner, 3 core variants x 10 tasks x 2 seeds, one multi-task fine-tune (one seed), and forgetting
-    for SODP on the 3 chosen tasks only."""
+    for SODP on the 3 chosen tasks and seed 0 only."""
     import dataclasses
 
     p = PRESETS["cpu-mt10"]
@@ -287,9 +287,7 @@ def test_cpu_mt10_plan_follows_its_preset():
     assert [s.meta["seed"] for s in plan.find(kind="finetune_multi")] == [0]
     forgetting = [n for n in names if n.startswith("eval_ft_") and n.endswith("__all")]
     assert sorted(forgetting) == sorted(
-        f"eval_ft_{t}_multi_bc_seed{s}__all"
-        for t in ("reach-v3", "drawer-close-v3", "window-open-v3")
-        for s in (0, 1)
+        f"eval_ft_{t}_multi_bc_seed0__all" for t in ("reach-v3", "drawer-close-v3", "window-open-v3")
     )
     # the 9 other tasks, and the fine-tuned task first: its score shows whether the checkpoint is a rerun
     for n in forgetting:
@@ -297,7 +295,13 @@ def test_cpu_mt10_plan_follows_its_preset():
         assert len(set(tasks)) == 10 and tasks[0] == plan.steps[run].meta["task"]
     # without the preset's restrictions: every main run is evaluated on the others, and the SAC row is a
     # separate 100k-step run per task
-    loose = dataclasses.replace(p, forgetting_tasks=None, forgetting_variants=None, sac_baseline_steps=None)
+    both_seeds = build_plan(
+        dataclasses.replace(p, forgetting_seeds=(0, 1)), ("main", "forgetting"), Path("/x")
+    )
+    assert sum(n.endswith("_multi_bc_seed1__all") for n in both_seeds.steps) == 3
+    loose = dataclasses.replace(
+        p, forgetting_tasks=None, forgetting_variants=None, forgetting_seeds=None, sac_baseline_steps=None
+    )
     loose_plan = build_plan(loose, ("main", "forgetting"), Path("/nonexistent/work"))
     assert sum(n.startswith("eval_ft_") and n.endswith("__all") for n in loose_plan.steps) == 60
     assert {s.meta["steps"] for s in loose_plan.find(kind="sac")} == {40_000, 100_000}

@@ -101,6 +101,8 @@ class Preset:
     forgetting_tasks: tuple[str, ...] | None = None
     # Variants whose runs the `forgetting` table evaluates (None = all of the main table's).
     forgetting_variants: tuple[str, ...] | None = None
+    # Seeds whose runs the `forgetting` table evaluates (None = all of the main table's).
+    forgetting_seeds: tuple[int, ...] | None = None
     # Extra tables: data-quality selections (beside first:0.5 and last:0.5), lambda values, unseen tasks.
     quality_selections: tuple[str, ...] = ("first:0.1", "first:0.2")
     lambdas: tuple[float, ...] = (0.1, 0.5, 1.0, 3.0)
@@ -265,7 +267,7 @@ class CpuMt10(Preset):
     all 10 tasks, 2 seeds, 100k env steps each, from one planner pre-trained on the first half of 40k-step
     SAC buffers (no task id, no reward); the SAC data runs themselves, evaluated at the end of their 40k
     steps, are the single-task SAC row; one planner fine-tuned on all 10 at once at the same total budget
-    (`multitask`); forgetting on 3 tasks (`forgetting`). Run it with
+    (`multitask`); forgetting on 3 tasks, seed 0 (`forgetting`). Run it with
     `--tables=main,multitask,forgetting --commit`: every finished step is committed under
     `eval/results/cpu-mt10/steps/`, so any clone continues it. Its cost is in eval/README.md."""
 
@@ -285,6 +287,8 @@ class CpuMt10(Preset):
     multitask_seeds: tuple[int, ...] | None = (0,)
     forgetting_tasks: tuple[str, ...] | None = ("reach-v3", "drawer-close-v3", "window-open-v3")
     forgetting_variants: tuple[str, ...] | None = ("bc",)
+    # One seed: each cell reruns its fine-tune (not kept in the ledger) before a 10-task evaluation.
+    forgetting_seeds: tuple[int, ...] | None = (0,)
     ft_eval_freq: int = 5
     eval_episodes: int = 50
     transfer_tasks: tuple[str, ...] = ()

@@ -22,13 +22,16 @@ from eval.reproduce_lib.tables.main import main_runs
 
 
 def add_steps(plan: Plan) -> None:
-    """Each main-table run of the preset's forgetting tasks and variants on every other pre-training task."""
+    """Each main-table run of the preset's forgetting tasks, variants and seeds on every other pre-training
+    task."""
     p = plan.preset
     for run in main_runs(plan):
         meta = run.meta
         if p.forgetting_tasks is not None and meta["task"] not in p.forgetting_tasks:
             continue
         if p.forgetting_variants is not None and meta["variant"] not in p.forgetting_variants:
+            continue
+        if p.forgetting_seeds is not None and meta["seed"] not in p.forgetting_seeds:
             continue
         others = tuple(t for t in p.pretrain_tasks if t != meta["task"])
         if others:
