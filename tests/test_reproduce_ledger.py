@@ -296,7 +296,7 @@ def test_cpu_mt10_plan_follows_its_preset():
     # without the preset's restrictions: every main run is evaluated on the others, and the SAC row is a
     # separate 100k-step run per task
     both_seeds = build_plan(
-        dataclasses.replace(p, forgetting_seeds=(0, 1)), ("main", "forgetting"), Path("/x")
+        dataclasses.replace(p, forgetting_seeds=(0, 1)), ("main", "forgetting"), Path("/nonexistent/work")
     )
     assert sum(n.endswith("_multi_bc_seed1__all") for n in both_seeds.steps) == 3
     loose = dataclasses.replace(
