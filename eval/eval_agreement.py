@@ -1,9 +1,11 @@
 """Does the fine-tuner's final evaluation agree with lerobot-eval on the same checkpoint?
 
     .venv/bin/python -m eval.eval_agreement --work=eval/results/cpu-small/work
+    .venv/bin/python -m eval.eval_agreement --work=eval/results/cpu-small   # the committed ledger
 
-For every finished fine-tune step of a reproduction's work folder (`python -m eval.reproduce`) that has a
-finished lerobot-eval of its checkpoint: the last in-loop evaluation (metrics.csv's `eval_success_rate` over
+For every finished fine-tune step of a reproduction's work folder (`python -m eval.reproduce`), or of its
+committed ledger (which keeps the same metrics.csv and lerobot-eval's summary), that has a finished
+lerobot-eval of its checkpoint: the last in-loop evaluation (metrics.csv's `eval_success_rate` over
 `eval_episodes`) against lerobot-eval's `pc_success`, their difference, and whether it is within 2 standard
 errors of a difference of two binomial rates (sqrt(p(1-p)/n_a + p(1-p)/n_b) at their pooled p). The two use
 different episode seeds, so agreement means "the same policy quality within sampling noise", not equal
@@ -20,6 +22,9 @@ from pathlib import Path
 
 from lerobot_sodp.finetune.metrics import read_metrics
 
+# lerobot-eval's own output in a work folder; the ledger keeps it as eval_summary.json, without video paths.
+EVAL_FILES = ("eval_info.json", "eval_summary.json")
+
 
 def pairs(work: Path) -> list[dict]:
     out = []
@@ -31,8 +36,8 @@ def pairs(work: Path) -> list[dict]:
         if not evaluated or not evaluated[-1].get("eval_episodes"):
             continue
         for ev in sorted((work / "steps").glob(f"eval_{run.name}__*")):
-            info = ev / "out" / "eval_info.json"
-            if not (ev / "done.json").exists() or not info.exists():
+            info = next((ev / "out" / f for f in EVAL_FILES if (ev / "out" / f).exists()), None)
+            if not (ev / "done.json").exists() or info is None:
                 continue
             groups = json.loads(info.read_text())["per_group"]
             if len(groups) != 1:  # a checkpoint scored on other tasks (forgetting): not the same protocol
@@ -64,7 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument(
-        "--work", type=Path, required=True, help="a reproduction's work folder (eval/results/<preset>/work)"
+        "--work",
+        type=Path,
+        required=True,
+        help="a work folder (eval/results/<preset>/work), or eval/results/<preset> for its ledger",
     )
     args = ap.parse_args(argv)
     found = pairs(args.work)
