@@ -20,10 +20,8 @@ import math
 import sys
 from pathlib import Path
 
+from eval.reproduce_lib.plan import eval_info_path
 from lerobot_sodp.finetune.metrics import read_metrics
-
-# lerobot-eval's own output in a work folder; the ledger keeps it as eval_summary.json, without video paths.
-EVAL_FILES = ("eval_info.json", "eval_summary.json")
 
 
 def pairs(work: Path) -> list[dict]:
@@ -36,7 +34,7 @@ def pairs(work: Path) -> list[dict]:
         if not evaluated or not evaluated[-1].get("eval_episodes"):
             continue
         for ev in sorted((work / "steps").glob(f"eval_{run.name}__*")):
-            info = next((ev / "out" / f for f in EVAL_FILES if (ev / "out" / f).exists()), None)
+            info = eval_info_path(ev)
             if not (ev / "done.json").exists() or info is None:
                 continue
             groups = json.loads(info.read_text())["per_group"]

@@ -25,13 +25,10 @@ def add_steps(plan: Plan) -> None:
     """Each main-table run of the preset's forgetting tasks, variants and seeds on every other pre-training
     task."""
     p = plan.preset
+    chosen = {"task": p.forgetting_tasks, "variant": p.forgetting_variants, "seed": p.forgetting_seeds}
     for run in main_runs(plan):
         meta = run.meta
-        if p.forgetting_tasks is not None and meta["task"] not in p.forgetting_tasks:
-            continue
-        if p.forgetting_variants is not None and meta["variant"] not in p.forgetting_variants:
-            continue
-        if p.forgetting_seeds is not None and meta["seed"] not in p.forgetting_seeds:
+        if any(allowed is not None and meta[key] not in allowed for key, allowed in chosen.items()):
             continue
         others = tuple(t for t in p.pretrain_tasks if t != meta["task"])
         if others:
