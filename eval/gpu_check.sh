@@ -6,7 +6,7 @@
 #
 # The planner it benchmarks is a 30-step lerobot-train checkpoint on generated buffers
 # (eval.runs.build_planner, reused when $OUT has one): compute does not depend on the weights. Record what it
-# prints in eval/README.md ("GPU check").
+# prints in docs/benchmarks.md, "GPU".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-/tmp/gpu_check}"

@@ -19,7 +19,8 @@
    each kill nothing is at `--root` (or a whole dataset, if the command had finished); the same command
    then succeeds without `--overwrite`, and the output folder holds the dataset and nothing else.
 
-Prints a table per part and a summary line (faults injected / survived, data lost) for eval/README.md.
+Prints a table per part and a summary line (faults injected / survived, data lost) for
+docs/benchmarks.md, "Hard kills".
 """
 
 from __future__ import annotations

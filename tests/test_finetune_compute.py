@@ -21,7 +21,8 @@ from lerobot_sodp.finetune.trainer import train
 from lerobot_sodp.finetune.update import update
 
 # bf16 against fp32 on the same pairs: bounds on the per-dimension log-ratio error, above what the real
-# planner measured (eval/README.md, "Fine-tune precision", where it is set against each step's clip range).
+# planner measured (docs/benchmarks.md, "Fine-tune precision", where it is set against each step's clip
+# range).
 BF16_LOG_RATIO_MAX = 0.02
 BF16_LOG_RATIO_MEAN = 0.003
 

@@ -207,7 +207,8 @@ class CpuSmall(Preset):
     SAC first-half buffers starts low on them; button-press-topdown's first half holds no success at all);
     push-v3 is pre-training data only. The issue's core comparison (SODP, BC-only, PPO alone) runs on 3
     seeds, kl, pretrain and SODP from the single-task planners on 2. Cost in core-minutes (its measured
-    parts are in the report's cost table and eval/README.md): SAC data 4 x 6; the SAC-from-scratch baseline,
+    parts are in the report's cost table and
+    eval/README.md, "Recorded runs"): SAC data 4 x 6; the SAC-from-scratch baseline,
     100k env steps on 3 tasks, 3 x ~25; pre-training 14 + 3 x 9; 45 fine-tunes of 25 iterations x 8 envs x
     500 env steps, ~4 min each when two share the cores (~2 core-min each, the target-buffer seeding
     inside the budget); 53 lerobot-evals of 50 episodes, ~1.5 min each. About 3 hours on 2 cores."""
@@ -269,7 +270,8 @@ class CpuMt10(Preset):
     steps, are the single-task SAC row; one planner fine-tuned on all 10 at once at the same total budget
     (`multitask`); forgetting on 3 tasks, seed 0 (`forgetting`). Run it with
     `--tables=main,multitask,forgetting --commit`: every finished step is committed under
-    `eval/results/cpu-mt10/steps/`, so any clone continues it. Its cost is in eval/README.md."""
+    `eval/results/cpu-mt10/steps/`, so any clone continues it. Its cost is in
+    eval/README.md, "Recorded runs"."""
 
     name: str = "cpu-mt10"
     pretrain_tasks: tuple[str, ...] = MT10

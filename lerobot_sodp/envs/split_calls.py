@@ -86,7 +86,8 @@ class EnvGroups:
 
     While one group's workers execute their chunks, the learner samples the next group's chunks, so a
     rollout tends to max(policy, env) rather than their sum when the envs leave a core free (its gain on
-    the dev machine: eval/README.md). Env i of the rollout is env i - offset of its group.
+    the dev machine: docs/decisions/0001-fine-tune-compute-defaults.md).
+    Env i of the rollout is env i - offset of its group.
     """
 
     def __init__(self, make_vec: Callable[[range], gym.vector.VectorEnv], n_envs: int, n_groups: int):

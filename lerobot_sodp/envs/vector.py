@@ -26,7 +26,8 @@ def main_modules() -> list[str]:
     Every worker runs the parent's main module again (as `__mp_main__`) before it unpickles its env: for
     `lerobot-sodp-finetune` (`from lerobot_sodp.scripts.finetune import main`) that imports LeRobot's
     policies and configs in each worker, each with its own private copy. With these modules in the
-    forkserver the re-run finds them already imported and shared (memory measured: eval/README.md). (The
+    forkserver the re-run finds them already imported and shared (memory measured:
+    docs/decisions/0007-env-worker-memory.md). (The
     forkserver's own `"__main__"` preload entry does not do this: CPython 3.12 never passes it the main
     path.)
     """

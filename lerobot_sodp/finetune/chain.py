@@ -68,7 +68,8 @@ class FineTunedChain:
     def sample(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Stochastic chains (B, S+1, H, A) and old log-probs at the fine-tuned steps (B, K'), in fp32: at a
         rollout's few envs per call bf16 is slower than fp32 on a CPU (its casts cost more than its matmuls
-        save), and its rounding against the update's is measured (eval/README.md, "Fine-tune precision")."""
+        save), and its rounding against the update's is measured
+        (docs/decisions/0002-fine-tune-precision.md)."""
         cond = self.model.encode(obs)
         if self.n_frozen_steps == 0:
             out = self.model.sample_chain(

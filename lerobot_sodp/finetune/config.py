@@ -106,11 +106,11 @@ class FinetuneConfig:
     # advantages come from a fitted baseline.
     critic_warmup_iterations: int = 2
     # PPO clip range of the per-denoising-step ratio at the last denoising step (measured against DPPO's
-    # 0.01 at this budget: eval/README.md).
+    # 0.01 at this budget: docs/decisions/0004-dppo-recipe.md).
     clip_eps: float = 0.05
     # Clip range at the noisiest fine-tuned step; the steps in between interpolate exponentially (DPPO:
-    # early steps' ratios are sharp; with it PPO alone kept its learning curve best: eval/README.md, "PPO
-    # alone"). None = clip_eps at every step.
+    # early steps' ratios are sharp; with it PPO alone kept its learning curve best:
+    # docs/decisions/0003-ppo-stability.md). None = clip_eps at every step.
     clip_eps_base: float | None = 0.01
     # Rate of that exponential interpolation.
     clip_eps_rate: float = 3.0
@@ -125,8 +125,8 @@ class FinetuneConfig:
     # Fine-tune only the last K' denoising steps; the earlier ones run a frozen pre-trained copy. None = all.
     # A PPO-only speed knob: with reg=bc the BC gains then reach only those K' steps (warned at start).
     ft_denoising_steps: int | None = None
-    # Passes over each iteration's rollout batch (the update's cost is proportional to it: eval/README.md,
-    # "Fine-tune benchmark").
+    # Passes over each iteration's rollout batch (the update's cost is proportional to it:
+    # docs/decisions/0001-fine-tune-compute-defaults.md).
     update_epochs: int = 5
     # (Chunk, fine-tuned denoising step) pairs per gradient step (DPPO's minibatches): the pairs of an
     # iteration are shuffled together and each minibatch is evaluated in one denoiser call.
@@ -138,7 +138,7 @@ class FinetuneConfig:
     max_grad_norm: float = 1.0
     # KL control: the update stops (this and the remaining epochs) at the first minibatch whose approx-KL to
     # the rollout's policy exceeds this, before its gradient step (None = never). A guard against the rare
-    # large step: it binds in few iterations (eval/README.md, "PPO alone").
+    # large step: it binds in few iterations (docs/decisions/0003-ppo-stability.md).
     target_kl: float | None = 0.01
 
     # ---- Regulariser (SODP's contribution is `bc`)
@@ -263,14 +263,15 @@ class FinetuneConfig:
 
 def partial_chain_bc_warning(ft: FinetuneConfig, num_inference_steps: int) -> str | None:
     """BC trains the fine-tuned copy at every noise level, but with K' < all steps the frozen planner still
-    runs the first ones: most of what BC learns never reaches the actions (measured: eval/README.md)."""
+    runs the first ones: most of what BC learns never reaches the actions (measured:
+    docs/decisions/0005-ft-denoising-steps.md)."""
     k = ft.ft_denoising_steps
     if ft.reg == "bc" and k is not None and k < num_inference_steps:
         return (
             f"--finetune.reg=bc with --finetune.ft_denoising_steps={k} of {num_inference_steps}: the "
             f"frozen planner runs the first {num_inference_steps - k} denoising steps, so the BC regulariser "
-            "reaches only the last ones and learns much less (eval/README.md). Leave ft_denoising_steps "
-            "unset for SODP."
+            "reaches only the last ones and learns much less (docs/decisions/0005-ft-denoising-steps.md). "
+            "Leave ft_denoising_steps unset for SODP."
         )
     return None
 

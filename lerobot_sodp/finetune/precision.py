@@ -3,8 +3,8 @@ CPUs with AMX or AVX512-BF16), fp32 elsewhere.
 
 Only the denoiser's forward in the update runs in bf16 (torch autocast: matmuls and convolutions); the
 weights, the optimizer state, the denoising step's mean and std, the log-probs and the losses stay fp32, so
-bf16 changes the rounding of eps and nothing else (its error on the PPO ratio: eval/README.md, "Fine-tune
-precision").
+bf16 changes the rounding of eps and nothing else (its error on the PPO ratio:
+docs/decisions/0002-fine-tune-precision.md).
 """
 
 from __future__ import annotations

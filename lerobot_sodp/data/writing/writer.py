@@ -1,8 +1,8 @@
 """Fast LeRobotDataset v3 writer for whole episodes of non-image data.
 
 LeRobot's `add_frame`/`save_episode` path validates every frame in Python, builds one `datasets.Dataset`
-per episode and rewrites `info.json`/`stats.json` after each episode (its rate is in eval/README.md's
-converter benchmark). Replay buffers hold tens of millions of transitions, so this module writes the same
+per episode and rewrites `info.json`/`stats.json` after each episode (its rate: docs/benchmarks.md,
+"Converter"). Replay buffers hold tens of millions of transitions, so this module writes the same
 v3 files directly with pyarrow (data parquet, `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
 `meta/episodes/`), using LeRobot's schemas and `aggregate_stats` and per-episode stats equal to its
 `compute_episode_stats` (`fast_stats`), so that `LeRobotDataset(repo_id, root=...)` reads it exactly as it
