@@ -103,11 +103,13 @@ def test_the_option_table_names_decision_records_that_exist():
     assert not missing, f"the option table names records that docs/decisions/ does not have: {missing}"
 
 
-def test_every_decision_record_has_its_four_parts():
+def test_every_decision_record_has_its_four_parts_and_is_in_the_index():
     records = sorted(DECISIONS.glob("[0-9][0-9][0-9][0-9]-*.md"))
     assert len(records) >= 10
+    index = (DECISIONS / "README.md").read_text()
     for record in records:
         assert {"Context", "Decision", "Evidence", "Consequences"} <= _headings(record), record.name
+        assert f"`{record.name}`" in index, f"docs/decisions/README.md does not list {record.name}"
 
 
 def test_eval_readme_is_a_reference_of_at_most_250_lines():
