@@ -1,6 +1,6 @@
 """`lerobot-sodp-collect`: make data in our envs.
 
-    # real sub-optimal buffers: SAC per task, full replay buffer in the flat layout + the SB3 model
+    # real sub-optimal buffers: SAC per task, full replay buffer in the flat layout + the SAC model
     lerobot-sodp-collect --behavior=sac --sac.steps=30000 --env.type=metaworld_state --env.task=mt10 \
         --output_dir=outputs/sac_buffers
     lerobot-sodp-convert --format=flat --input=outputs/sac_buffers --select=first:0.5 --root=...
@@ -26,6 +26,8 @@ from lerobot.utils.utils import init_logging
 import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp policy)
 from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.config_loading import load_policy_config
+from lerobot_sodp.data.collection.sac import RunSchedule, SACSettings
+from lerobot_sodp.data.collection.sac_backends import SAC_BACKENDS
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts._help import help_requested, print_help
@@ -39,6 +41,24 @@ BEHAVIORS = ("sac", "scripted", "random", "policy")
 class SACConfig:
     # Environment steps of SAC training per task (its whole replay buffer is saved).
     steps: int = 30000
+    # sbx (Stable Baselines' JAX SAC) or sb3 (stable-baselines3, PyTorch): same algorithm and output;
+    # eval/README.md, "SAC collector benchmark" compares their speed.
+    backend: str = "sbx"
+    # Env steps between gradient phases, and gradient steps per phase (updates per env step =
+    # gradient_steps / train_freq).
+    train_freq: int = 1
+    gradient_steps: int = 1
+    # Meta-World's protocol for the data learner: False = episodes end only at the time limit (a truncation,
+    # bootstrapped), as Meta-World's SAC baselines and the MTDiff data do; True = also at the first success.
+    terminate_on_success: bool = False
+    # Checkpoint (model, replay buffer, recorded transitions) every N env steps, for --resume=true; 0 = never.
+    # A checkpoint ends the running episode, so N is best a multiple of the episode length.
+    checkpoint_every: int = 0
+    # A learning-curve point every N env steps (<task>_curve.json): the actor's mean action over
+    # eval_episodes episodes, episode i reset with eval_seed + i; 0 = no curve.
+    eval_every: int = 0
+    eval_episodes: int = 10
+    eval_seed: int = 100_000
     # Steps of uniform random actions before SAC starts learning.
     learning_starts: int = 1000
     # SGD minibatch size.
@@ -51,6 +71,36 @@ class SACConfig:
     gamma: float = 0.99
     # Also save SB3's own replay-buffer pickle (<task>_replay_buffer.pkl, readable by --format=sb3).
     save_sb3_buffer: bool = False
+
+    def validate(self) -> None:
+        if self.backend not in SAC_BACKENDS:
+            raise ValueError(f"--sac.backend must be one of {SAC_BACKENDS}, got {self.backend!r}")
+        for name in ("steps", "train_freq", "gradient_steps", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--sac.{name} must be >= 1, got {getattr(self, name)}")
+        # SAC collects train_freq env steps between updates: a pause point elsewhere would overshoot it
+        for name in ("steps", "checkpoint_every", "eval_every"):
+            value = getattr(self, name)
+            if value < 0 or value % self.train_freq:
+                raise ValueError(
+                    f"--sac.{name}={value} must be a non-negative multiple of "
+                    f"--sac.train_freq={self.train_freq}"
+                )
+
+    def settings(self) -> SACSettings:
+        return SACSettings(
+            backend=self.backend,
+            train_freq=self.train_freq,
+            gradient_steps=self.gradient_steps,
+            learning_starts=self.learning_starts,
+            batch_size=self.batch_size,
+            learning_rate=self.learning_rate,
+            net_arch=tuple(self.net_arch),
+            gamma=self.gamma,
+        )
+
+    def schedule(self) -> RunSchedule:
+        return RunSchedule(self.checkpoint_every, self.eval_every, self.eval_episodes, self.eval_seed)
 
 
 @dataclass
@@ -78,6 +128,8 @@ class CollectConfig(DatasetOutputConfig):
     output_dir: Path = Path("outputs/sac_buffers")
     # Dataset id for the LeRobotDataset written by scripted/random/policy.
     repo_id: str = "local/sodp_collected"
+    # sac: continue each task's run from its last checkpoint (<output_dir>/<task>_checkpoints) if it has one.
+    resume: bool = False
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -95,8 +147,9 @@ class CollectConfig(DatasetOutputConfig):
             raise ValueError(f"--random_action_prob must be in [0, 1], got {self.random_action_prob}")
         if self.noise < 0:
             raise ValueError(f"--noise must be >= 0, got {self.noise}")
-        if self.sac.steps < 1:
-            raise ValueError(f"--sac.steps must be >= 1, got {self.sac.steps}")
+        self.sac.validate()
+        if self.resume and self.behavior != "sac":
+            raise ValueError(f"--resume=true is for --behavior=sac runs, not --behavior={self.behavior}")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -110,21 +163,20 @@ def collect_sac(cfg: CollectConfig) -> list[Path]:
         # state SAC acts; the point clouds are recorded too, in DP3's zarr layout
         from lerobot_sodp.data.collection.adroit_sac import train_sac_pointcloud as train_sac
     else:
-        from lerobot_sodp.data.collection.collectors import train_sac
+        from lerobot_sodp.data.collection.sac import train_sac
 
     out = []
     for i, task in enumerate(cfg.env.task_names()):
         path = train_sac(
-            cfg.env.make_single_env(task),
+            cfg.env.make_single_env(task, terminate_on_success=cfg.sac.terminate_on_success),
             task,
             cfg.output_dir,
             steps=cfg.sac.steps,
             seed=cfg.seed + i,
-            learning_starts=cfg.sac.learning_starts,
-            batch_size=cfg.sac.batch_size,
-            learning_rate=cfg.sac.learning_rate,
-            net_arch=tuple(cfg.sac.net_arch),
-            gamma=cfg.sac.gamma,
+            settings=cfg.sac.settings(),
+            schedule=cfg.sac.schedule(),
+            make_eval_env=lambda task=task: cfg.env.make_single_env(task),
+            resume=cfg.resume,
             save_sb3_buffer=cfg.sac.save_sb3_buffer,
             overwrite=cfg.overwrite,
             progress=cfg.progress,
@@ -189,6 +241,10 @@ The flags a collection needs:
                                    adroit: door | hammer | pen
   --n_episodes=N                   episodes per task (scripted, random, policy)
   --sac.steps=N                    SAC env steps per task (sac)
+  --sac.backend=sbx|sb3            SAC implementation (sac; sbx, JAX, is the faster on a CPU)
+  --sac.train_freq=N --sac.gradient_steps=K  K gradient steps every N env steps (sac)
+  --sac.checkpoint_every=N --resume=true     checkpoint every N env steps; continue a killed run (sac)
+  --sac.eval_every=N               a deterministic learning-curve point every N env steps (sac)
   --root=DIR --repo_id=local/NAME  the dataset written (scripted, random, policy)
   --output_dir=DIR                 the replay buffers and SAC models (sac)
   --overwrite=true                 replace existing outputs

@@ -9,7 +9,7 @@ transition's point cloud and hand state are recorded alongside, in insertion ord
 
 `D/door.zarr` holds `data/point_cloud (T, N, point_dim)`, `data/state (T, 24)` (agent_pos),
 `data/action`, `data/reward`, `data/success`, `data/full_state` (what SAC saw) and `meta/episode_ends`;
-`D/door.npz` and `D/door_sac.zip` are the usual flat buffer and SAC model of `collectors.train_sac`.
+`D/door.npz` and `D/door_sac.zip` are the usual flat buffer and SAC model of `sac.train_sac`.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from lerobot_sodp.cli_errors import ExistingOutputError
-from lerobot_sodp.data.collection.collectors import train_sac
+from lerobot_sodp.cli_errors import ExistingOutputError, UsageError
+from lerobot_sodp.data.collection.sac import train_sac
 from lerobot_sodp.data.sources.flat_npz import episode_ends
 from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
 
@@ -80,11 +80,15 @@ def write_dp3_zarr(
 def train_sac_pointcloud(
     env: gym.Env, task: str, out_dir: Path, *, steps: int, seed: int, overwrite: bool = False, **sac_kwargs
 ) -> Path:
-    """Train SAC on `env`'s flat state (see `collectors.train_sac`) and write `<out_dir>/<task>.zarr`."""
+    """Train SAC on `env`'s flat state (see `sac.train_sac`) and write `<out_dir>/<task>.zarr`."""
     out_dir = Path(out_dir)
     target = out_dir / f"{task}.zarr"
     if target.exists() and not overwrite:
         raise ExistingOutputError(f"{target} already exists; pass --overwrite=true to replace it")
+    schedule = sac_kwargs.get("schedule")
+    if sac_kwargs.get("resume") or (schedule is not None and schedule.checkpoint_every):
+        # the recorded point clouds live in this process only
+        raise UsageError("Adroit SAC runs neither checkpoint nor resume; leave --sac.checkpoint_every=0")
     recorder = PointCloudRecorder(env)
     npz_path = train_sac(recorder, task, out_dir, steps=steps, seed=seed, overwrite=overwrite, **sac_kwargs)
     with np.load(npz_path) as flat:

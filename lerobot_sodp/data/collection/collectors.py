@@ -1,4 +1,4 @@
-"""Data collection in our envs: rollouts by a behaviour, and SAC training that keeps its replay buffer.
+"""Data collection in our envs: rollouts by a behaviour (SAC training that keeps its replay buffer: `sac`).
 
 Written against the env protocol every env of ours follows (dict observations whose keys lerobot-eval
 maps, `info["is_success"]`, `state_vector()`, `_max_episode_steps`), so the same code records Meta-World
@@ -10,14 +10,11 @@ observation.environment_state, any other array key k -> observation.k.
 from __future__ import annotations
 
 import logging
-import shutil
 from collections.abc import Callable
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
-from lerobot_sodp.cli_errors import ExistingOutputError
 from lerobot_sodp.constants import (
     ACTION,
     NEXT_DONE,
@@ -27,7 +24,6 @@ from lerobot_sodp.constants import (
     OBS_POINTCLOUD,
     OBS_STATE,
 )
-from lerobot_sodp.data.writing.staging import remove_stale_staging, staging_dir
 from lerobot_sodp.data.writing.writer import MIN_EPISODE_FRAMES, Episode
 from lerobot_sodp.progress import progress as progress_bar
 
@@ -158,134 +154,3 @@ def collect_episodes(
         finally:
             env.close()
     bar.close()
-
-
-class FlatStateEnv(gym.Env):
-    """Flat-Box view of one of our envs for stable-baselines3 (obs = `state_vector()`), recording every
-    transition in insertion order: the flat replay-buffer layout, with success flags SB3 does not keep."""
-
-    def __init__(self, env: gym.Env):
-        self.env = env
-        dim = int(np.asarray(env.state_vector()).shape[0]) if hasattr(env, "state_vector") else None
-        if dim is None:
-            raise TypeError(f"{type(env).__name__} has no state_vector(); SAC needs a flat state")
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-        self.action_space = env.action_space
-        self.record: dict[str, list] = {
-            "observations": [],
-            "actions": [],
-            "rewards": [],
-            "dones": [],
-            "success": [],
-        }
-        self._obs = None
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        _, info = self.env.reset(seed=seed, options=options)
-        self._obs = np.asarray(self.env.state_vector(), dtype=np.float32)
-        return self._obs.copy(), info
-
-    def step(self, action):
-        _, reward, terminated, truncated, info = self.env.step(action)
-        rec = self.record
-        rec["observations"].append(self._obs)
-        rec["actions"].append(np.asarray(action, dtype=np.float32))
-        rec["rewards"].append(np.float32(reward))
-        rec["dones"].append(bool(terminated or truncated))
-        rec["success"].append(bool(info.get("is_success", False)))
-        self._obs = np.asarray(self.env.state_vector(), dtype=np.float32)
-        return self._obs.copy(), reward, terminated, truncated, info
-
-    def buffer(self) -> dict[str, np.ndarray]:
-        """The recorded transitions as flat-layout arrays."""
-        rec = self.record
-        return {
-            "observations": np.stack(rec["observations"]).astype(np.float32),
-            "actions": np.stack(rec["actions"]).astype(np.float32),
-            "rewards": np.asarray(rec["rewards"], dtype=np.float32),
-            "dones": np.asarray(rec["dones"], dtype=np.float32),
-            "success": np.asarray(rec["success"], dtype=np.float32),
-        }
-
-    def close(self):
-        self.env.close()
-
-
-def train_sac(
-    env: gym.Env,
-    task: str,
-    out_dir: Path,
-    *,
-    steps: int,
-    seed: int,
-    learning_starts: int = 1000,
-    batch_size: int = 256,
-    learning_rate: float = 3e-4,
-    net_arch: tuple[int, ...] = (256, 256),
-    gamma: float = 0.99,
-    save_sb3_buffer: bool = False,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> Path:
-    """Train SB3 SAC on `env` for `steps` steps; write `<task>.npz` (flat layout: every transition SAC saw,
-    in order), `<task>_sac.zip` (the model) and optionally `<task>_replay_buffer.pkl` into `out_dir`."""
-    import torch
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.logger import Logger
-
-    out_dir = Path(out_dir)
-    targets = [out_dir / f"{task}.npz", out_dir / f"{task}_sac.zip"]
-    if save_sb3_buffer:
-        targets.append(out_dir / f"{task}_replay_buffer.pkl")
-    existing = [p for p in targets if p.exists()]
-    if existing and not overwrite:
-        raise ExistingOutputError(f"{existing[0]} already exists; pass --overwrite=true to replace it")
-    torch.set_num_threads(1)
-    flat = FlatStateEnv(env)
-    model = SAC(
-        "MlpPolicy",
-        flat,
-        learning_starts=min(learning_starts, steps),
-        batch_size=batch_size,
-        learning_rate=learning_rate,
-        gamma=gamma,
-        buffer_size=max(steps, 1),
-        policy_kwargs={"net_arch": list(net_arch)},
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
-
-    class _Bar(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.bar = progress_bar(total=steps, desc=f"SAC {task}", unit="step", disable=not progress)
-
-        def _on_step(self) -> bool:
-            self.bar.update(1)
-            if self.n_calls % 500 == 0:
-                recent = flat.record["success"][-500:]
-                self.bar.set_postfix(success_rate=f"{np.mean(recent):.2f}")
-            return True
-
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
-    # No log outputs: SB3's default logger would create an empty SB3-<date> folder in /tmp on every run.
-    model.set_logger(Logger(folder=None, output_formats=[]))
-    model.learn(total_timesteps=steps, callback=_Bar())
-    out_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_staging(out_dir / task)
-    tmp = staging_dir(out_dir / task)
-    tmp.mkdir()
-    try:
-        np.savez(tmp / f"{task}.npz", **flat.buffer())
-        model.save(tmp / f"{task}_sac.zip")
-        if save_sb3_buffer:
-            model.save_replay_buffer(tmp / f"{task}_replay_buffer.pkl")
-        for target in targets:
-            (tmp / target.name).replace(target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    flat.close()
-    return targets[0]
