@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from stable_baselines3.common.save_util import load_from_pkl
 
+from eval.reproduce_lib.sac_eval import evaluate_sac
 from lerobot_sodp.data.collection.sac import RunSchedule, segment_ends
 from lerobot_sodp.data.collection.sac_backends import load_sac, model_backend
 from lerobot_sodp.scripts import collect as collect_script
@@ -59,6 +60,9 @@ def test_backend_and_update_ratio_reach_the_model(
     assert [p["env_steps"] for p in curve["points"]] == [500, 1000]
     assert all(p["episodes"] == 2 and 0.0 <= p["success_rate"] <= 1.0 for p in curve["points"])
     assert curve["deterministic"] and curve["first_seed"] == 100_000
+    # the SAC row's evaluator loads either backend's model and scores it as the last curve point did
+    scored = evaluate_sac(model_path, "reach-v3", n_episodes=2, seed=100_000)["per_group"]["reach-v3"]
+    assert scored["avg_sum_reward"] == pytest.approx(curve["points"][-1]["avg_return"], rel=1e-6)
 
 
 def test_sac_episodes_last_500_steps_through_an_early_success(tmp_path, monkeypatch):

@@ -1,4 +1,4 @@
-"""Deterministic evaluation of a saved SB3 SAC model (`<task>_sac.zip`, from `lerobot-sodp-collect`).
+"""Deterministic evaluation of a saved SAC model (`<task>_sac.zip` from `lerobot-sodp-collect`, sb3 or sbx).
 
     python eval/reproduce_lib/sac_eval.py --model=DIR/reach-v3_sac.zip --task=reach-v3 --n_episodes=20 \
         --seed=100000 --output=OUT/eval_info.json
@@ -19,43 +19,24 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
 
 def evaluate_sac(model_path: Path, task: str, n_episodes: int, seed: int) -> dict:
     """Success rate (%), mean return and episode lengths of the SAC actor's mean action."""
-    import torch
-    from stable_baselines3 import SAC
-
+    from lerobot_sodp.data.collection.sac_backends import load_sac
+    from lerobot_sodp.data.collection.sac_policy_eval import evaluate_actor
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 
-    torch.set_num_threads(1)
-    model = SAC.load(str(model_path), device="cpu")
+    model = load_sac(model_path)
     env = MetaworldStateEnvConfig(task=task).make_single_env()
-    successes, returns, lengths = [], [], []
     try:
-        for i in range(n_episodes):
-            env.reset(seed=seed + i)
-            total, success, steps = 0.0, False, 0
-            while True:
-                obs = np.asarray(env.state_vector(), dtype=np.float32)
-                action, _ = model.predict(obs, deterministic=True)
-                _, reward, terminated, truncated, info = env.step(action)
-                total += float(reward)
-                steps += 1
-                success = success or bool(info.get("is_success", False))
-                if terminated or truncated:
-                    break
-            successes.append(success)
-            returns.append(total)
-            lengths.append(steps)
+        scores = evaluate_actor(model, env, n_episodes, seed)
     finally:
         env.close()
     group = {
-        "pc_success": 100.0 * float(np.mean(successes)),
-        "avg_sum_reward": float(np.mean(returns)),
+        "pc_success": 100.0 * scores["success_rate"],
+        "avg_sum_reward": scores["avg_return"],
         "n_episodes": n_episodes,
-        "episode_lengths": lengths,
+        "episode_lengths": scores["episode_lengths"],
     }
     return {"per_group": {task: group}, "overall": dict(group), "model": str(model_path), "seed": seed}
 
@@ -69,7 +50,7 @@ def main() -> None:
     ap.add_argument("--output", required=True, type=Path)
     args = ap.parse_args()
     if not args.model.is_file():
-        raise SystemExit(f"sac_eval: no SB3 model at {args.model}")
+        raise SystemExit(f"sac_eval: no SAC model at {args.model}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     info = evaluate_sac(args.model, args.task, args.n_episodes, args.seed)
     args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,123 @@
+"""Does a cheaper SAC update ratio learn as well as one update per env step? The check that picks the
+collector's default (`--sac.train_freq`).
+
+    python -m eval.sac_learning_check --output_dir=outputs/sac_learning_check          # runs, then the table
+    python -m eval.sac_learning_check --output_dir=outputs/sac_learning_check --report # the table only
+
+Every (setting, task, seed) is one `lerobot-sodp-collect --behavior=sac` run with a deterministic learning
+curve (`--sac.eval_every`), checkpointed and resumed with `--resume=true`, so a killed check reruns with the
+same command and loses at most one checkpoint interval; finished runs are skipped. The table gives each
+setting's success at each curve step, pooled over seeds (episodes = seeds x eval episodes), and its verdict
+against UTD 1 of the same backend: "below" only when it is lower by more than 2 standard errors of the
+difference of the two pooled success rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+TASKS = ("reach-v3", "drawer-close-v3", "window-open-v3")
+TRAIN_FREQS = (1, 2, 4)  # gradient_steps 1: UTD 1, 1/2, 1/4
+
+
+def run_dir(out: Path, backend: str, train_freq: int, task: str, seed: int) -> Path:
+    return out / f"{backend}_tf{train_freq}" / f"{task}_seed{seed}"
+
+
+def command(args, train_freq: int, task: str, seed: int) -> list[str]:
+    return [
+        str(BIN / "lerobot-sodp-collect"),
+        "--behavior=sac",
+        f"--sac.backend={args.backend}",
+        f"--sac.train_freq={train_freq}",
+        "--sac.gradient_steps=1",
+        f"--sac.steps={args.steps}",
+        f"--sac.eval_every={args.eval_every}",
+        f"--sac.eval_episodes={args.eval_episodes}",
+        f"--sac.checkpoint_every={args.eval_every}",
+        "--resume=true",
+        f"--env.task={task}",
+        f"--seed={seed}",
+        f"--output_dir={run_dir(args.output_dir, args.backend, train_freq, task, seed)}",
+        "--progress=false",
+    ]
+
+
+def curve(out: Path, backend: str, train_freq: int, task: str, seed: int) -> dict[int, float] | None:
+    path = run_dir(out, backend, train_freq, task, seed) / f"{task}_curve.json"
+    if not path.exists():
+        return None
+    return {p["env_steps"]: p["success_rate"] for p in json.loads(path.read_text())["points"]}
+
+
+def pooled(rates: list[float], episodes: int) -> tuple[float, float]:
+    """Mean success and its binomial standard error over all the seeds' evaluation episodes."""
+    n = episodes * len(rates)
+    p = sum(rates) / len(rates)
+    return p, math.sqrt(max(p * (1 - p), 0.25 / n) / n)  # floor: a 0% or 100% cell still has noise
+
+
+def table(args) -> str:
+    lines = [
+        f"SAC learning check ({args.backend}, {args.eval_episodes} deterministic episodes per point, "
+        f"seeds {list(args.seeds)}): success % pooled over seeds; verdict vs train_freq 1",
+        "",
+        "| task | env steps | " + " | ".join(f"train_freq {f}" for f in TRAIN_FREQS) + " |",
+        "|---|---:|" + "---:|" * len(TRAIN_FREQS),
+    ]
+    for task in TASKS:
+        curves = {
+            f: [curve(args.output_dir, args.backend, f, task, s) for s in args.seeds] for f in TRAIN_FREQS
+        }
+        for step in args.report_steps:
+            scores = {}
+            for f in TRAIN_FREQS:
+                rates = [c[step] for c in curves[f] if c is not None and step in c]
+                if len(rates) == len(args.seeds):
+                    scores[f] = pooled(rates, args.eval_episodes)
+            base = scores.get(TRAIN_FREQS[0])
+            cells = []
+            for f in TRAIN_FREQS:
+                if f not in scores:
+                    cells.append("pending")
+                elif f == TRAIN_FREQS[0] or base is None:
+                    cells.append(f"{100 * scores[f][0]:.0f}")
+                else:
+                    below = scores[f][0] - base[0] < -2 * math.hypot(scores[f][1], base[1])
+                    cells.append(f"{100 * scores[f][0]:.0f} ({'below' if below else 'not below'})")
+            lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--output_dir", type=Path, required=True)
+    ap.add_argument("--backend", default="sbx", choices=("sbx", "sb3"))
+    ap.add_argument("--steps", type=int, default=200_000)
+    ap.add_argument("--eval_every", type=int, default=25_000)
+    ap.add_argument("--eval_episodes", type=int, default=20)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--report_steps", type=int, nargs="+", default=[100_000, 200_000])
+    ap.add_argument("--report", action="store_true", help="print the table of the finished runs only")
+    args = ap.parse_args()
+    if not args.report:
+        for task in TASKS:
+            for seed in args.seeds:
+                for f in TRAIN_FREQS:
+                    if (
+                        run_dir(args.output_dir, args.backend, f, task, seed) / f"{task}_curve.json"
+                    ).exists():
+                        continue
+                    print(" ".join(command(args, f, task, seed)), flush=True)
+                    subprocess.run(command(args, f, task, seed), check=True)
+    print(table(args))
+
+
+if __name__ == "__main__":
+    main()
