@@ -109,3 +109,24 @@ def test_bad_sac_options_are_refused(monkeypatch, tmp_path):
         with pytest.raises(SystemExit) as exc:
             collect(monkeypatch, "--sac.train_freq=2", bad, f"--output_dir={tmp_path}")
         assert message in str(exc.value.code), (bad, exc.value.code)
+
+
+def test_a_checkpoint_inside_an_episode_ends_it_as_a_truncation(tmp_path, monkeypatch):
+    """A checkpoint that falls inside an episode closes it (bootstrapped) so that a resumed run, which starts
+    a fresh episode, writes the same kind of buffer as an uninterrupted one."""
+    collect(
+        monkeypatch,
+        "--env.task=reach-v3",
+        "--sac.backend=sb3",
+        "--sac.steps=600",
+        "--sac.learning_starts=600",
+        "--sac.checkpoint_every=300",
+        "--sac.save_sb3_buffer=true",
+        f"--output_dir={tmp_path}",
+    )
+    buffer = dict(np.load(tmp_path / "reach-v3.npz"))
+    np.testing.assert_array_equal(np.flatnonzero(buffer["dones"]), [299])
+    sb3 = load_from_pkl(tmp_path / "reach-v3_replay_buffer.pkl")
+    np.testing.assert_array_equal(sb3.timeouts[:, 0], buffer["dones"])
+    # the episode after the cut starts from a reset: its first observation is not the cut one's successor
+    assert not np.array_equal(buffer["observations"][300], sb3.next_observations[299, 0])

@@ -103,12 +103,15 @@ class Plan:
             f"--seed={seed}",
             f"--output_dir={self.out(name)}",
             "--progress=false",
+            *self.preset.sac_args,
         ]
         meta = {"kind": "sac", "task": task, "steps": steps, "seed": seed}
         outputs = (f"out/{task}.npz", f"out/{task}_sac.zip")
+        curve = (f"out/{task}_curve.json",) if any(a.startswith("--sac.eval_every=") for a in cmd) else ()
         return self.add(
-            Step(name, cmd, env=self.env(), meta=meta, keep=(BUFFER_STATS,), provides=outputs,
-                 summarize=lambda folder, task=task: write_buffer_stats(folder / "out" / f"{task}.npz"))
+            Step(name, cmd, env=self.env(), meta=meta, keep=(BUFFER_STATS, *curve), provides=outputs,
+                 summarize=lambda folder, task=task: write_buffer_stats(folder / "out" / f"{task}.npz"),
+                 resumable="--resume=true" in cmd)
         )  # fmt: skip
 
     def sac_buffer(self, task: str) -> Path:

@@ -65,6 +65,9 @@ class Preset:
     single_task_finetune: bool = True
     # Seed of the SAC runs that make the data (a baseline run with the same seed and budget is the same run).
     collect_seed: int = 0
+    # Extra flags of every SAC run (backend, update ratio, checkpoints, learning curve); empty keeps the
+    # commands, so the cached steps, of the presets that predate them.
+    sac_args: tuple[str, ...] = ()
     # The pre-training command: lerobot-sodp-train (lerobot-train with the in-memory data path, the same
     # weights for the same seed) or lerobot-train itself.
     train_command: str = "lerobot-sodp-train"
@@ -294,6 +297,39 @@ class CpuMt10(Preset):
     transfer_tasks: tuple[str, ...] = ()
 
 
+# SAC at paper-like scale on a CPU: sbx at one update per 4 env steps (eval/README.md, "SAC collector
+# benchmark"; the learning check there decides it finally), checkpointed and resumed so that a killed run
+# loses at most one interval, with a deterministic learning curve every 25k env steps.
+PAPER_SCALE_SAC_ARGS = (
+    "--sac.backend=sbx",
+    "--sac.train_freq=4",
+    "--sac.gradient_steps=1",
+    "--sac.checkpoint_every=25000",
+    "--resume=true",
+    "--sac.eval_every=25000",
+    "--sac.eval_episodes=20",
+)
+
+
+@dataclass(frozen=True)
+class CpuMt10Paper(CpuMt10):
+    """cpu-mt10 at paper-like data scale: SAC for 500k env steps per MT10 task (the MTDiff release's
+    buffers are 1M), its first 50% (about 250k transitions per task) pre-training one planner; the main
+    table at 3 seeds x 100k env steps per run, 50 lerobot-eval episodes per cell. SAC's learning curve every
+    25k env steps is the ledger's record of the data runs. Scaffolding: its budgets are planned and tested,
+    not yet run (pre-training steps are a first guess, to be set where the loss flattens)."""
+
+    name: str = "cpu-mt10-paper"
+    sac_steps: int = 500_000
+    sac_args: tuple[str, ...] = PAPER_SCALE_SAC_ARGS
+    # The SAC row at the fine-tune budget (100k) per seed; the data runs (500k) are scored too.
+    sac_baseline_steps: int | None = None
+    sac_baseline_seeds: tuple[int, ...] | None = (0,)
+    pretrain_steps: int = 100_000
+    seeds: tuple[int, ...] = (0, 1, 2)
+    multitask_seeds: tuple[int, ...] | None = ()
+
+
 @dataclass(frozen=True)
 class Gpu(Preset):
     """Documented larger preset for one GPU and >= 16 CPU cores (not run on the CPU dev machine).
@@ -331,4 +367,6 @@ class Gpu(Preset):
     adroit_ft_env_steps: int = 100_000
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), CpuMt10(), Gpu())}
+PRESETS: dict[str, Preset] = {
+    p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), CpuMt10(), CpuMt10Paper(), Gpu())
+}

@@ -41,7 +41,9 @@ class Step:
     """One CLI call. `slots` is how many cores it occupies (`gpus`: how many GPUs, for Ray); `prepare(folder)`
     runs just before the command and `summarize(folder)` just after it succeeds (it writes compact files for
     the ledger). `keep`: paths under the step folder the ledger commits; `provides`: paths its dependents
-    read, whose absence makes a finished step run again when a dependent still has to run."""
+    read, whose absence makes a finished step run again when a dependent still has to run. `resumable`: the
+    command continues what an interrupted run of the same command left in its folder (a SAC run with
+    `--resume=true`), so that folder is kept instead of emptied."""
 
     name: str
     cmd: list[str]
@@ -54,6 +56,7 @@ class Step:
     keep: tuple[str, ...] = ()
     provides: tuple[str, ...] = ()
     summarize: Callable[[Path], None] | None = None
+    resumable: bool = False
 
 
 def step_dir(work: Path, name: str) -> Path:
@@ -74,6 +77,18 @@ def _fresh_folder(work: Path, name: str) -> Path:
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     return folder
+
+
+def _interrupted_run_of(step: Step, work: Path) -> bool:
+    """A resumable step's folder holds an unfinished run of this very command."""
+    folder = step_dir(work, step.name)
+    cmd_file = folder / "cmd.txt"
+    return (
+        step.resumable
+        and read_done(work, step.name) is None
+        and cmd_file.is_file()
+        and cmd_file.read_text() == shlex.join(step.cmd) + "\n"
+    )
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -257,7 +272,11 @@ def run_steps(
                     log(f"[rebuild] {s.name}: a step to run reads outputs of it the ledger does not keep")
                 elif read_done(work, s.name) is not None or (ledger and ledger.entry(s.name)):
                     log(f"[stale] {s.name}: its command or an input changed since it finished; redoing it")
-                folder = _fresh_folder(work, s.name)
+                if _interrupted_run_of(s, work):
+                    folder = step_dir(work, s.name)
+                    log(f"[resume] {s.name}: continuing the interrupted run in {folder}")
+                else:
+                    folder = _fresh_folder(work, s.name)
                 (folder / "cmd.txt").write_text(shlex.join(s.cmd) + "\n")
                 if s.prepare is not None:
                     s.prepare(folder)

@@ -40,7 +40,8 @@ class ConvertConfig(DatasetOutputConfig):
     # dp3_zarr: the .zarr).
     input: str = ""
     # Per task, which whole episodes to keep: all, first:F or last:F (F in (0,1] of that task's transitions,
-    # rounded down, at least one episode). SODP pre-trains on first:0.5.
+    # rounded down, at least one episode), or first_episodes:N. SODP pre-trains on first:0.5 (of an MTDiff
+    # release: first_episodes:1000).
     select: str = "all"
     # Comma list of source task names to convert (mtdiff folders / flat buffer files); empty = all of them.
     tasks: str = ""
@@ -135,6 +136,7 @@ The flags a conversion needs:
   --format=mtdiff|flat|sb3|dp3_zarr  the source layout (flat: what lerobot-sodp-collect --behavior=sac writes)
   --input=PATH                     the source folder or file
   --select=all|first:F|last:F      whole episodes from the start (end) of each task's buffer, F of it
+  --select=first_episodes:N        the first N episodes of each task (MTDiff's sub-optimal split: 1000)
   --repo_id=local/NAME             the dataset id (--dataset.repo_id of the training run)
   --root=DIR                       the dataset folder (--dataset.root of the training run)
   --overwrite=true                 replace an existing --root
