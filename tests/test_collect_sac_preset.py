@@ -51,3 +51,14 @@ def test_a_resumable_step_keeps_its_interrupted_folder(tmp_path):
         first = run_steps([step(name, resumable)], work, 1, poll_s=0.02, log=lambda _: None)
         assert first == {name: "failed"}
         assert run_steps([step(name, resumable)], work, 1, poll_s=0.02, log=lambda _: None) == {name: second}
+
+
+def test_cpu_mt10_paper_dry_run(tmp_path, capsys):
+    from eval import reproduce as rp
+
+    assert (
+        rp.main(["--preset=cpu-mt10-paper", "--tables=main", "--dry_run", f"--results_dir={tmp_path}"]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "--sac.steps=500000" in text and "--sac.checkpoint_every=25000 --resume=true" in text
+    assert not (tmp_path / "cpu-mt10-paper").exists()
