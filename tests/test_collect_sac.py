@@ -13,6 +13,7 @@ from stable_baselines3.common.save_util import load_from_pkl
 from eval.reproduce_lib.sac_eval import evaluate_sac
 from lerobot_sodp.data.collection.sac import RunSchedule, segment_ends
 from lerobot_sodp.data.collection.sac_backends import load_sac, model_backend
+from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts import collect as collect_script
 
 TINY = ["--sac.batch_size=32", "--sac.net_arch=[32,32]", "--progress=false"]
@@ -104,29 +105,37 @@ def test_bad_sac_options_are_refused(monkeypatch, tmp_path):
     for bad, message in [
         ("--sac.backend=tf", "--sac.backend must be one of"),
         ("--sac.train_freq=0", "--sac.train_freq must be >= 1"),
-        ("--sac.checkpoint_every=1001", "must be a non-negative multiple of --sac.train_freq=2"),
+        ("--sac.checkpoint_every=-1", "--sac.checkpoint_every must be >= 0"),
     ]:
         with pytest.raises(SystemExit) as exc:
-            collect(monkeypatch, "--sac.train_freq=2", bad, f"--output_dir={tmp_path}")
+            collect(monkeypatch, bad, f"--output_dir={tmp_path}")
         assert message in str(exc.value.code), (bad, exc.value.code)
 
 
 def test_a_checkpoint_inside_an_episode_ends_it_as_a_truncation(tmp_path, monkeypatch):
     """A checkpoint that falls inside an episode closes it (bootstrapped) so that a resumed run, which starts
-    a fresh episode, writes the same kind of buffer as an uninterrupted one."""
+    a fresh episode, writes the same kind of buffer as an uninterrupted one. Budgets that are not multiples
+    of train_freq run exactly: 301 env steps between checkpoints, 602 in all."""
     collect(
         monkeypatch,
         "--env.task=reach-v3",
         "--sac.backend=sb3",
-        "--sac.steps=600",
+        "--sac.train_freq=4",
+        "--sac.steps=602",
         "--sac.learning_starts=600",
-        "--sac.checkpoint_every=300",
+        "--sac.checkpoint_every=301",
         "--sac.save_sb3_buffer=true",
         f"--output_dir={tmp_path}",
     )
     buffer = dict(np.load(tmp_path / "reach-v3.npz"))
-    np.testing.assert_array_equal(np.flatnonzero(buffer["dones"]), [299])
+    assert len(buffer["dones"]) == 602
+    np.testing.assert_array_equal(np.flatnonzero(buffer["dones"]), [300])
     sb3 = load_from_pkl(tmp_path / "reach-v3_replay_buffer.pkl")
     np.testing.assert_array_equal(sb3.timeouts[:, 0], buffer["dones"])
-    # the episode after the cut starts from a reset: its first observation is not the cut one's successor
-    assert not np.array_equal(buffer["observations"][300], sb3.next_observations[299, 0])
+    # the episode after the cut starts from a reset seeded by the step count (seed 0 + 301 env steps)
+    env = MetaworldStateEnvConfig(task="reach-v3").make_single_env()
+    env.reset(seed=301)
+    np.testing.assert_array_equal(buffer["observations"][301], env.state_vector())
+    assert not np.array_equal(buffer["observations"][301], sb3.next_observations[300, 0])
+    # past learning_starts: one phase at 601 (4 steps from 597) and one at 602 (the 1-step remainder)
+    assert json.loads((tmp_path / "reach-v3_sac.json").read_text())["gradient_updates"] == 2

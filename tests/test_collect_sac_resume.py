@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts import collect as collect_script
 
 BIN = Path(sys.executable).parent
@@ -73,9 +74,13 @@ def test_sigkill_after_a_checkpoint_then_resume(tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.flatnonzero(buffer["dones"]), np.arange(499, STEPS, 500))
     for key, value in before.items():  # the pre-kill prefix is the checkpoint's, transition for transition
         np.testing.assert_array_equal(buffer[key][:EVERY], value, err_msg=key)
+    # after the checkpoint, the reset an uninterrupted run makes too: seeded by seed 0 + the step count
+    env = MetaworldStateEnvConfig(task="reach-v3").make_single_env()
+    env.reset(seed=EVERY)
+    np.testing.assert_array_equal(buffer["observations"][EVERY], env.state_vector())
     record = json.loads((out / "reach-v3_sac.json").read_text())
     assert record["resumed_at"] == [EVERY] and record["env_steps"] == STEPS
-    assert record["gradient_updates"] == STEPS - LEARNING_STARTS  # one per env step after the warm-up, none twice
+    assert record["gradient_updates"] == STEPS - LEARNING_STARTS  # one per step after the warm-up, none twice
     assert not (out / "reach-v3_checkpoints").exists()  # a finished run leaves no checkpoint behind
 
     # A finished output is refused without --overwrite=true, and left as it was.

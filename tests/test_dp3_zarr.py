@@ -139,11 +139,13 @@ def test_adroit_sac_records_point_clouds_for_a_first_30_percent_split(tmp_path):
     """SAC acts on the flat state; its zarr converts, and `first:0.3` keeps the earliest episodes."""
     from lerobot_sodp.constants import NEXT_REWARD, NEXT_SUCCESS
     from lerobot_sodp.data.collection.adroit_sac import train_sac_pointcloud
+    from lerobot_sodp.data.collection.sac import SACSettings
     from lerobot_sodp.envs.adroit_config import AdroitEnvConfig
 
     env = AdroitEnvConfig(task="pen", episode_length=10, n_points=32).make_single_env()
+    settings = SACSettings(backend="sb3", train_freq=1, learning_starts=20, batch_size=16)
     store = train_sac_pointcloud(
-        env, "pen", tmp_path / "sac", steps=61, seed=0, learning_starts=20, batch_size=16, progress=False
+        env, "pen", tmp_path / "sac", steps=61, seed=0, settings=settings, progress=False
     )
     group = zarr.open_group(str(store), mode="r")
     ends = group["meta/episode_ends"][:]

@@ -15,7 +15,7 @@
 import datetime
 import logging
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from lerobot.configs import parser
@@ -45,8 +45,8 @@ class SACConfig:
     # eval/README.md, "SAC collector benchmark" compares their speed.
     backend: str = "sbx"
     # Env steps between gradient phases, and gradient steps per phase (updates per env step =
-    # gradient_steps / train_freq).
-    train_freq: int = 1
+    # gradient_steps / train_freq); eval/README.md, "SAC collector benchmark" gives the default's reasons.
+    train_freq: int = 4
     gradient_steps: int = 1
     # Meta-World's protocol for the data learner: False = episodes end only at the time limit (a truncation,
     # bootstrapped), as Meta-World's SAC baselines and the MTDiff data do; True = also at the first success.
@@ -78,26 +78,13 @@ class SACConfig:
         for name in ("steps", "train_freq", "gradient_steps", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--sac.{name} must be >= 1, got {getattr(self, name)}")
-        # SAC collects train_freq env steps between updates: a pause point elsewhere would overshoot it
-        for name in ("steps", "checkpoint_every", "eval_every"):
-            value = getattr(self, name)
-            if value < 0 or value % self.train_freq:
-                raise ValueError(
-                    f"--sac.{name}={value} must be a non-negative multiple of "
-                    f"--sac.train_freq={self.train_freq}"
-                )
+        for name in ("checkpoint_every", "eval_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--sac.{name} must be >= 0 (0 = never), got {getattr(self, name)}")
 
     def settings(self) -> SACSettings:
-        return SACSettings(
-            backend=self.backend,
-            train_freq=self.train_freq,
-            gradient_steps=self.gradient_steps,
-            learning_starts=self.learning_starts,
-            batch_size=self.batch_size,
-            learning_rate=self.learning_rate,
-            net_arch=tuple(self.net_arch),
-            gamma=self.gamma,
-        )
+        values = {f.name: getattr(self, f.name) for f in fields(SACSettings)}
+        return SACSettings(**{**values, "net_arch": tuple(self.net_arch)})
 
     def schedule(self) -> RunSchedule:
         return RunSchedule(self.checkpoint_every, self.eval_every, self.eval_episodes, self.eval_seed)

@@ -94,7 +94,7 @@ class SACSettings:
     """What a SAC run learns with; a resumed run must use the same."""
 
     backend: str = "sbx"
-    train_freq: int = 1
+    train_freq: int = 4
     gradient_steps: int = 1
     learning_starts: int = 1000
     batch_size: int = 256
@@ -183,9 +183,10 @@ def write_checkpoint(root: Path, model, flat: FlatStateEnv, state: dict) -> Path
     return target
 
 
-def end_episode_here(model, flat: FlatStateEnv) -> None:
-    """Close the running episode as a time-limit truncation (bootstrapped), so that the segment after a
-    checkpoint starts a fresh episode whether or not the process was restarted in between."""
+def end_episode_here(model, flat: FlatStateEnv, seed: int) -> None:
+    """Close the running episode as a time-limit truncation (bootstrapped) and seed the next reset from the
+    step count, so that the segment after a checkpoint starts the same fresh episode whether or not the
+    process was restarted in between."""
     if flat.record["dones"] and not flat.record["dones"][-1]:
         buffer = model.replay_buffer
         last = (buffer.pos - 1) % buffer.buffer_size
@@ -193,6 +194,7 @@ def end_episode_here(model, flat: FlatStateEnv) -> None:
         buffer.timeouts[last] = 1.0
         flat.record["dones"][-1] = True
     model._last_obs = None  # the next learn() resets the env
+    model.env.seed(seed + model.num_timesteps)
 
 
 def _resume(ckpt: Path, flat: FlatStateEnv, settings: SACSettings, seed: int):
@@ -265,7 +267,7 @@ def train_sac(
     if ckpt is not None:
         model, curve, resumed_at = _resume(ckpt, flat, settings, seed)
         resumed_at.append(int(model.num_timesteps))
-        model.env.seed(seed + model.num_timesteps)  # the resumed episodes' configurations follow from it
+        model.env.seed(seed + model.num_timesteps)  # as end_episode_here did before the checkpoint
         logger.info(f"Resuming SAC {task} from {ckpt} ({model.num_timesteps} of {steps} env steps)")
     else:
         model, curve = _new_model(flat, settings, steps, seed), []
@@ -289,19 +291,37 @@ def train_sac(
     callback = _bar_callback(bar, flat)
     fresh = ckpt is None
     for end in segment_ends(steps, schedule, start=model.num_timesteps):
-        model.learn(total_timesteps=end - model.num_timesteps, reset_num_timesteps=fresh, callback=callback)
+        learn_exactly(model, end - model.num_timesteps, fresh, callback)
         fresh = False
         if schedule.eval_every and end % schedule.eval_every == 0:
             curve.append(_curve_point(model, make_eval_env, schedule))
             bar.set_postfix(eval_success=f"{curve[-1]['success_rate']:.2f}")
         if schedule.checkpoint_every and end % schedule.checkpoint_every == 0 and end < steps:
-            end_episode_here(model, flat)
+            end_episode_here(model, flat, seed)
             write_checkpoint(ckpt_root, model, flat, state)
     bar.close()
     _write_outputs(model, flat, out_dir, task, targets, state)
     shutil.rmtree(ckpt_root, ignore_errors=True)
     flat.close()
     return targets[0]
+
+
+def learn_exactly(model, steps: int, reset: bool, callback) -> None:
+    """`steps` more env steps of training, not one more: SAC collects `train_freq` env steps between gradient
+    phases, so a remainder runs as one shorter phase."""
+    from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
+    freq = model.train_freq
+    whole = steps - steps % freq.frequency
+    if whole:
+        model.learn(total_timesteps=whole, reset_num_timesteps=reset, callback=callback)
+        reset = False
+    if whole < steps:
+        model.train_freq = TrainFreq(steps - whole, TrainFrequencyUnit.STEP)
+        try:
+            model.learn(total_timesteps=steps - whole, reset_num_timesteps=reset, callback=callback)
+        finally:
+            model.train_freq = freq
 
 
 def _bar_callback(bar, flat: FlatStateEnv):
