@@ -47,6 +47,7 @@ def test_sac_buffer_to_dataset_with_first_half(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == [
         "reach-v3.npz",
         "reach-v3_replay_buffer.pkl",
+        "reach-v3_sac.json",
         "reach-v3_sac.zip",
     ]
     buf = dict(np.load(out / "reach-v3.npz"))

@@ -24,6 +24,7 @@ ARGS = [
     "--behavior=sac",
     "--env.task=reach-v3",
     "--sac.backend=sb3",
+    "--sac.train_freq=1",
     f"--sac.steps={STEPS}",
     f"--sac.checkpoint_every={EVERY}",
     f"--sac.learning_starts={LEARNING_STARTS}",
