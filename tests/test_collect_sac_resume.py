@@ -68,7 +68,14 @@ def test_sigkill_after_a_checkpoint_then_resume(tmp_path, monkeypatch):
         collect_script.main()
     assert "checkpoint of an unfinished run" in str(exc.value.code) and "--resume=true" in str(exc.value.code)
 
-    monkeypatch.setattr(sys, "argv", ["lerobot-sodp-collect", *ARGS, f"--output_dir={out}", "--resume=true"])
+    # nor continued with other settings than it was made with
+    resume = ["lerobot-sodp-collect", *ARGS, f"--output_dir={out}", "--resume=true"]
+    monkeypatch.setattr(sys, "argv", [*resume, "--sac.batch_size=64"])
+    with pytest.raises(SystemExit) as exc:
+        collect_script.main()
+    assert "the checkpoint was made with batch_size=32" in str(exc.value.code)
+
+    monkeypatch.setattr(sys, "argv", resume)
     collect_script.main()
     buffer = dict(np.load(out / "reach-v3.npz"))
     assert len(buffer["dones"]) == STEPS and buffer["observations"].shape == (STEPS, 39)

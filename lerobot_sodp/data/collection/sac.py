@@ -199,8 +199,9 @@ def end_episode_here(model, flat: FlatStateEnv, seed: int) -> None:
 
 def _resume(ckpt: Path, flat: FlatStateEnv, settings: SACSettings, seed: int):
     state = json.loads((ckpt / "state.json").read_text())
-    saved = {**state["settings"], "seed": state["seed"]}
-    wanted = {**_json_settings(settings), "seed": seed}
+    ends_at_success = getattr(flat.env.unwrapped, "terminate_on_success", None)
+    saved = {**state["settings"], **{k: state[k] for k in ("seed", "terminate_on_success")}}
+    wanted = {**_json_settings(settings), "seed": seed, "terminate_on_success": ends_at_success}
     differ = sorted(k for k in wanted if saved.get(k) != wanted[k])
     if differ:
         raise UsageError(
