@@ -301,7 +301,8 @@ class CpuMt10(Preset):
 
 # SAC at paper-like scale on a CPU: sbx at one update per 4 env steps
 # (docs/decisions/0011-sac-implementation.md; its learning check decides it finally), checkpointed and
-# resumed so that a killed run loses at most one interval, with a deterministic learning curve every 25k env steps.
+# resumed so that a killed run loses at most one interval, with a deterministic learning curve every 25k
+# env steps.
 PAPER_SCALE_SAC_ARGS = (
     "--sac.backend=sbx",
     "--sac.train_freq=4",
