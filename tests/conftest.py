@@ -9,7 +9,30 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("WANDB_MODE", "disabled")
 
 
+import random  # noqa: E402
+
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402  (the environment above is set before anything imports MuJoCo or the Hub)
+import torch  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def process_wide_state():
+    """Each test starts from torch's defaults (threads, no denormal flush, seeds) and gives them back: a
+    fine-tune run sets them for the whole process, so otherwise a result would depend on which tests ran
+    before it in the same worker."""
+    threads = torch.get_num_threads()
+    rng = (torch.random.get_rng_state(), np.random.get_state(), random.getstate())
+    torch.set_flush_denormal(False)
+    torch.manual_seed(0)
+    np.random.seed(0)
+    random.seed(0)
+    yield
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(False)
+    torch.random.set_rng_state(rng[0])
+    np.random.set_state(rng[1])
+    random.setstate(rng[2])
 
 
 @pytest.fixture(scope="session")

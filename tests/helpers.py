@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,9 @@ if TYPE_CHECKING:
     from lerobot_sodp.finetune.config import FinetunePipelineConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# The env timeout of tests whose workers crash: a dead worker is seen at once (its pipe closes), so the bound
+# only ends a hung one, and it also covers the workers' start-up (imports) on a loaded machine.
+HUNG_WORKER_S = 900.0
 VENV_BIN = Path(sys.executable).parent
 
 
@@ -91,6 +95,13 @@ def _run(cmd: list[str], timeout: int, env: dict | None) -> subprocess.Completed
         **(env or {}),
     }
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO_ROOT)
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on now (the OS picks it), for a launcher's rendezvous."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, float]:
@@ -184,6 +195,7 @@ def make_cfg(
         ddim_steps=None,  # the toy planner's own 10 steps (its tests' outcomes are tuned to them)
         clip_eps_base=None,  # one clip range and no KL stop: the toy tests' steps are large on purpose
         target_kl=None,
+        precision="fp32",  # "auto" is bf16 on some CPUs: the tests' thresholds are for one precision
     )
     env = ToyTargetEnvConfig(**{"episode_length": 8, **(env_kwargs or {})})
     return FinetunePipelineConfig(
@@ -194,6 +206,25 @@ def make_cfg(
         seed=7,
         resume=resume,
     )
+
+
+def assert_same_rows(rows: list[dict], rows_b: list[dict]) -> None:
+    """Two runs' metrics.csv rows agree in every filled column but the timing one (a resumed run against an
+    uninterrupted one)."""
+    import pytest
+
+    def comparable(row: dict) -> dict:
+        return {k: v for k, v in row.items() if k != "env_steps_per_s" and v != ""}
+
+    assert len(rows) == len(rows_b)
+    for a, b in zip(rows, rows_b):
+        a, b = comparable(a), comparable(b)
+        assert a.keys() == b.keys(), (a["iteration"], a.keys() ^ b.keys())
+        for k in a:
+            if k == "phase":
+                assert a[k] == b[k]
+            else:
+                assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-4, abs=1e-6), (a["iteration"], k)
 
 
 # ---- SODP policy configs

@@ -78,7 +78,10 @@ def test_acceptance_command_with_default_episode_length(trained, tmp_path):
         ]
     )
     assert res.returncode == 0, res.stderr[-3000:]
-    assert (tmp_path / "E" / "eval_info.json").exists()
+    info = json.loads((tmp_path / "E" / "eval_info.json").read_text())
+    assert info["per_group"]["reach-v3"]["n_episodes"] == 2
+    rewards = info["per_task"][0]["metrics"]["sum_rewards"]
+    assert len(rewards) == 2 and all(r > 0 for r in rewards)  # reach-v3 rewards are positive every step
 
 
 def test_train_refuses_dataset_without_usable_observation(tmp_path):

@@ -10,7 +10,6 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts import collect as collect_script
-from lerobot_sodp.scripts import convert as convert_script
 
 BIN = Path(sys.executable).parent
 
@@ -157,4 +156,3 @@ def test_help_documents_every_field():
     for f in dataclasses.fields(collect_script.CollectConfig):
         assert f"--{f.name}" in res.stdout, f.name
     assert "--sac.steps" in res.stdout and "--env.type" in res.stdout
-    assert convert_script.ConvertConfig  # both CLIs import cleanly

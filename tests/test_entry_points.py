@@ -1,10 +1,8 @@
-"""Every console script the distribution declares exists, imports and answers `--help`."""
+"""Every console script the distribution declares exists and points at a callable (`--help` of each one:
+tests/test_cli_usage.py)."""
 
 import importlib
 from importlib.metadata import distribution
-
-import pytest
-from helpers import run_cli
 
 SCRIPTS = sorted(
     (ep.name, ep.value)
@@ -21,12 +19,6 @@ def test_the_distribution_declares_its_commands():
         "lerobot-sodp-finetune",
         "lerobot-sodp-train",
     ]
-
-
-@pytest.mark.parametrize(("name", "target"), SCRIPTS, ids=[name for name, _ in SCRIPTS])
-def test_console_script_imports_and_prints_its_help(name, target):
-    module, _, attr = target.partition(":")
-    assert callable(getattr(importlib.import_module(module), attr))
-    res = run_cli([name, "--help"], timeout=120)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert "usage" in res.stdout.lower() and "Traceback" not in res.stderr
+    for name, target in SCRIPTS:
+        module, _, attr = target.partition(":")
+        assert callable(getattr(importlib.import_module(module), attr)), name

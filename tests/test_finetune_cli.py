@@ -2,6 +2,7 @@
 push."""
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -9,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import VENV_BIN, run_cli
+from helpers import VENV_BIN, free_port, run_cli
 
 from lerobot_sodp.finetune import hub
 from lerobot_sodp.finetune.config import resolve_policy_path
@@ -93,6 +94,23 @@ def test_acceptance_cli(pretrained, tmp_path):
     _eval(out / "checkpoints" / "last" / "pretrained_model", tmp_path / "E")
 
 
+def _wait_for(condition, proc: subprocess.Popen, what: str, log: Path, bound_s: float = 900.0) -> None:
+    """Poll `condition` until it holds; fail at once if `proc` exits first, or after `bound_s` (generous:
+    a loaded 2-core machine takes minutes to import torch and LeRobot and start the run)."""
+    deadline = time.monotonic() + bound_s
+    while not condition():
+        if proc.poll() is not None:
+            tail = log.read_text()[-3000:]
+            pytest.fail(f"the fine-tuner exited ({proc.returncode}) before {what}:\n{tail}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"no {what} within {bound_s:.0f} s:\n{log.read_text()[-3000:]}")
+        time.sleep(0.2)
+
+
+def _rows_written(csv: Path) -> int:
+    return len(csv.read_text().splitlines()) - 1 if csv.exists() else 0
+
+
 def test_sigterm_writes_a_final_checkpoint(pretrained, tmp_path):
     out = tmp_path / "ft"
     args = [
@@ -102,24 +120,22 @@ def test_sigterm_writes_a_final_checkpoint(pretrained, tmp_path):
         "--finetune.eval_freq=-1", "--finetune.minibatch_size=8", "--policy.device=cpu",
         f"--output_dir={out}",
     ]  # fmt: skip
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env={**__import__("os").environ, "HF_HUB_OFFLINE": "1"})  # fmt: skip
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            csv = out / "metrics.csv"
-            if csv.exists() and len(csv.read_text().splitlines()) >= 3:
-                break
-            time.sleep(0.5)
-        else:
-            pytest.fail("no metrics written within 120 s")
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    csv, log = out / "metrics.csv", tmp_path / "stderr.log"
+    with open(log, "w") as err_file:  # a file, not a pipe: a child never blocks on a full pipe
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err_file, text=True,
+                                env={**os.environ, "HF_HUB_OFFLINE": "1"})  # fmt: skip
+        try:
+            _wait_for(lambda: _rows_written(csv) >= 2, proc, "2 metrics rows", log)
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=600)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    err = log.read_text()
     assert proc.returncode == 0, err[-3000:]
-    assert "SIGTERM" in err
+    assert "signal SIGTERM: writing a final checkpoint" in err
+    assert err.count("Checkpoint ") == 1, err[-3000:]  # one final save, wherever the signal landed
     last = out / "checkpoints" / "last"
     assert (last / "pretrained_model" / "model.safetensors").is_file()
     step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
@@ -171,21 +187,21 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
 
 
 @pytest.mark.parametrize(
-    ("launcher", "port", "task"),
+    ("launcher", "task"),
     [
-        (["--cpu", "--num_processes=2"], 29633, "toy"),
-        (["--multi_gpu", "--num_processes=2"], 29634, "near@0.5,far@-0.5"),
+        (["--cpu", "--num_processes=2"], "toy"),
+        (["--multi_gpu", "--num_processes=2"], "near@0.5,far@-0.5"),
     ],
     ids=["cpu", "multi_gpu-two_tasks"],
 )
-def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, port, task):
+def test_two_processes_each_with_their_own_envs(pretrained, tmp_path, launcher, task):
     """The issue's `accelerate launch --num_processes=2 --cpu` (accelerate starts one process; the fine-tuner
     re-runs itself under torch.distributed.run) and accelerate's multi-process launcher, on a CPU machine;
     the second also fine-tunes one planner on two tasks (each process runs one env of each)."""
     out = tmp_path / "ft"
     res = run_cli(
         [
-            "accelerate", "launch", *launcher, f"--main_process_port={port}",
+            "accelerate", "launch", *launcher, f"--main_process_port={free_port()}",
             "-m", "lerobot_sodp.scripts.finetune",
             f"--policy.path={pretrained}", "--env.type=sodp_toy_target", "--env.episode_length=8",
             f"--env.task={task}",

@@ -149,13 +149,13 @@ def test_precision_auto_follows_the_hardware():
 
 
 def test_the_fine_tuner_flushes_denormals(pretrained, tmp_path):
+    tiny = torch.tensor([1e-40], dtype=torch.float32)  # a subnormal fp32 number
+    assert (tiny * 1.0).item() != 0.0  # kept before the run (the conftest fixture resets the flag)
     trainer = build_run(make_cfg(pretrained, tmp_path / "run"))
     try:
-        tiny = torch.tensor([1e-40], dtype=torch.float32)  # a subnormal fp32 number
         assert (tiny * 1.0).item() == 0.0
     finally:
         trainer.close()
-        torch.set_flush_denormal(False)
 
 
 def test_target_kl_stops_the_update_at_the_first_minibatch_beyond_it(pretrained, tmp_path):

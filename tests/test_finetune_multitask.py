@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import make_cfg, run_cli
+from helpers import assert_same_rows, make_cfg, run_cli
 
 from lerobot_sodp.constants import OBS_STATE
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
@@ -184,9 +184,8 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
         resumed.close()
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
     assert [r["iteration"] for r in rows_b] == [r["iteration"] for r in rows]
-    for a, b in zip(rows, rows_b):
-        for k in ("success_rate/near@0.5", "success_rate/far@-0.5", "target_buffer_size/far@-0.5"):
-            assert a[k] == b[k], k
+    assert {"success_rate/near@0.5", "target_buffer_size/far@-0.5"} <= rows[-1].keys()
+    assert_same_rows(rows, rows_b)  # every column, the per-task ones included
 
 
 def test_seeding_counts_episodes_per_task_and_waits_for_every_tasks_first_success(pretrained, tmp_path):

@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from helpers import make_cfg
+from helpers import HUNG_WORKER_S, make_cfg
 from torch import nn
 
 from lerobot_sodp.finetune import objectives as obj
@@ -164,7 +164,7 @@ def test_max_env_restarts_bounds_the_restarts_of_crashed_workers(pretrained, tmp
     for limit in (0, 1):
         marker = tmp_path / f"crashed{limit}"
         with finetuner(pretrained, tmp_path / f"r{limit}", reg="none", n_envs=2, async_envs=True,
-                       env_timeout_s=30, max_env_restarts=limit,
+                       env_timeout_s=HUNG_WORKER_S, max_env_restarts=limit,
                        env_kwargs={"crash_at_step": 6, "crash_marker": str(marker)}) as trainer:  # fmt: skip
             if limit == 0:
                 with pytest.raises(RuntimeError, match=r"failed 1 times \(--finetune.max_env_restarts=0\)"):
@@ -175,14 +175,17 @@ def test_max_env_restarts_bounds_the_restarts_of_crashed_workers(pretrained, tmp
             assert marker.exists() and trainer.counters.env_restarts == 1
 
 
-@pytest.mark.parametrize(("n_eval_envs", "envs"), [(None, 2), (3, 3)])
-def test_n_eval_envs_sets_the_evaluation_envs(pretrained, tmp_path, n_eval_envs, envs):
-    """Unset: min(n_envs=4, n_eval_episodes=2) envs; set: that many, still scoring n_eval_episodes."""
-    with finetuner(pretrained, tmp_path / "run", reg="none", n_eval_episodes=2,
-                   n_eval_envs=n_eval_envs) as trainer:  # fmt: skip
+@pytest.mark.parametrize(("n_eval_envs", "envs", "reach"), [(None, 2, 0.0), (3, 3, 100.0)])
+def test_n_eval_envs_sets_the_evaluation_envs(pretrained, tmp_path, n_eval_envs, envs, reach):
+    """Unset: min(n_envs=4, n_eval_episodes=2) envs; set: that many, still scoring n_eval_episodes. A
+    success distance no action reaches (0) scores 0, one every action reaches (100) scores 1 at the
+    first step of each episode."""
+    with finetuner(pretrained, tmp_path / "run", reg="none", n_eval_episodes=2, n_eval_envs=n_eval_envs,
+                   env_kwargs={"success_distance": reach}) as trainer:  # fmt: skip
         result = evaluate(trainer)
         assert trainer.eval_env.num_envs == envs and len(trainer.eval_env_tasks) == envs
-    assert result["eval_episodes"] == 2 and 0.0 <= result["eval_success_rate"] <= 1.0
+    assert result["eval_episodes"] == 2 and result["eval_success_rate"] == (1.0 if reach else 0.0)
+    assert (result["eval_return"] > -reach) if reach else (result["eval_return"] < 0)
 
 
 def test_critic_lr_is_the_step_of_the_critic_optimizer(pretrained, tmp_path):

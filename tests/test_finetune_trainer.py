@@ -6,7 +6,7 @@ import os
 
 import pytest
 import torch
-from helpers import make_cfg
+from helpers import HUNG_WORKER_S, assert_same_rows, make_cfg
 
 from lerobot_sodp.finetune import objectives as obj
 from lerobot_sodp.finetune.advantages import compute_advantages
@@ -164,10 +164,6 @@ def test_bc_only_objective_has_no_ppo_term(pretrained, tmp_path):
         trainer.close()
 
 
-def _comparable(row: dict) -> dict:
-    return {k: v for k, v in row.items() if k not in ("env_steps_per_s",) and v != ""}
-
-
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_path):
     common = dict(reg="bc", n_init_episodes=4, save_freq=1, env_kwargs={"success_distance": 1.2})
     full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=120, **common))
@@ -195,21 +191,14 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_p
     # a GAE run (the default) logs its critic's fit and the reward scale; both continue across the resume,
     # so the rows after it can only match if the critic, its optimizer and the scaler were restored
     assert all(r["explained_variance"] != "" and float(r["return_scale"]) > 0 for r in train_rows)
-    for a, b in zip(rows, rows_b):
-        a, b = _comparable(a), _comparable(b)
-        assert a.keys() == b.keys()
-        for k in a:
-            if k == "phase":
-                assert a[k] == b[k]
-            else:
-                assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-4, abs=1e-6), k
+    assert_same_rows(rows, rows_b)
     assert (tmp_path / "part" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()
 
 
 def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
     marker = tmp_path / "crashed"
     cfg = make_cfg(
-        pretrained, tmp_path / "run", reg="none", n_envs=2, async_envs=True, env_timeout_s=30,
+        pretrained, tmp_path / "run", reg="none", n_envs=2, async_envs=True, env_timeout_s=HUNG_WORKER_S,
         env_kwargs={"crash_at_step": 6, "crash_marker": str(marker)},
     )  # fmt: skip
     trainer = build_run(cfg)
@@ -236,7 +225,15 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
     first, last = rows[0], rows[-1]
     assert (first["phase"], first["iteration"], first["env_steps"]) == ("pretrained", "0", "0")
-    assert 0.0 <= float(first["eval_success_rate"]) <= 1.0 and first["eval_return"] != ""
+    # the evaluation is deterministic: the untouched planner's own scores, as a fresh run measures them
+    fresh = build_run(make_cfg(pretrained, tmp_path / "fresh", reg="none", n_eval_episodes=2))
+    try:
+        expected = evaluate(fresh)
+    finally:
+        fresh.close()
+    assert float(first["eval_success_rate"]) == expected["eval_success_rate"]
+    assert float(first["eval_return"]) == pytest.approx(expected["eval_return"], rel=1e-6)
+    assert float(last["eval_return"]) != pytest.approx(expected["eval_return"], rel=1e-6)  # after training
     assert last["phase"] == "train" and last["eval_success_rate"] != ""  # and the final evaluation
 
 

@@ -1,6 +1,7 @@
 """`--wandb.enable=true`: a fine-tune's metrics, evaluation videos and checkpoints reach wandb through
 LeRobot's own logger (offline mode: the run's records are read back from its .wandb file)."""
 
+import time
 from pathlib import Path
 
 import pytest
@@ -12,25 +13,45 @@ from lerobot_sodp.finetune.run import build_run
 from lerobot_sodp.finetune.trainer import train
 
 
-def _records(run_dir: Path) -> dict[str, list]:
-    """The history rows ({key: value}) and the artifact names of an offline wandb run."""
+def _scan(path: Path) -> dict[str, list] | None:
+    """The history rows ({key: value}), the artifact names and the record kinds of an offline wandb run's
+    .wandb file; None while its last block is still being written."""
     from wandb.proto import wandb_internal_pb2 as pb
     from wandb.sdk.internal import datastore
 
-    (path,) = run_dir.glob("run-*.wandb")
     store = datastore.DataStore()
     store.open_for_scan(str(path))
-    out: dict[str, list] = {"history": [], "artifacts": []}
-    while (data := store.scan_data()) is not None:
-        record = pb.Record()
-        record.ParseFromString(data)
-        kind = record.WhichOneof("record_type")
-        if kind == "history":
-            items = record.history.item  # a media value is nested: ("eval/video", "path"), ...
-            out["history"].append({i.key or ".".join(i.nested_key): i.value_json for i in items})
-        elif kind == "artifact":
-            out["artifacts"].append(record.artifact.name)
+    out: dict[str, list] = {"history": [], "artifacts": [], "kinds": []}
+    try:
+        while (data := store.scan_data()) is not None:
+            record = pb.Record()
+            record.ParseFromString(data)
+            kind = record.WhichOneof("record_type")
+            out["kinds"].append(kind)
+            if kind == "history":
+                items = record.history.item  # a media value is nested: ("eval/video", "path"), ...
+                out["history"].append({i.key or ".".join(i.nested_key): i.value_json for i in items})
+            elif kind == "artifact":
+                out["artifacts"].append(record.artifact.name)
+    except AssertionError:  # a record cut off by the end of the file: the writer is not done
+        return None
+    finally:
+        store.close()
     return out
+
+
+def _records(run_dir: Path, bound_s: float = 600.0) -> dict[str, list]:
+    """The run's records once its exit record is on disk. wandb-core keeps the current 32 KiB block of the
+    .wandb file in memory until the block is full or the run's stream closes, which can come after
+    `wandb.finish()` has returned: until then the file can end anywhere, even right after its header."""
+    (path,) = run_dir.glob("run-*.wandb")
+    deadline = time.monotonic() + bound_s
+    while (records := _scan(path)) is None or "exit" not in records["kinds"]:
+        if time.monotonic() > deadline:
+            pytest.fail(f"no exit record in {path} within {bound_s:.0f} s of wandb.finish(): {records}")
+        time.sleep(0.1)
+    assert records["kinds"][-1] == "exit"  # nothing after the exit record: the run was read whole
+    return records
 
 
 def test_wandb_gets_every_metrics_column_the_eval_video_and_the_checkpoint(pretrained, tmp_path, monkeypatch):

@@ -2,7 +2,6 @@
 the real commands; these are the pieces it relies on, in isolation)."""
 
 import json
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,10 +19,9 @@ from lerobot_sodp.finetune.metrics import COLUMNS, MetricsLog, read_metrics
 
 
 def dead_pid() -> int:
-    """The pid of a process that has exited (what a SIGKILLed writer's staging names)."""
-    dead = subprocess.Popen(["true"])
-    dead.wait()
-    return dead.pid
+    """A pid no process has (what a SIGKILLed writer's staging names): the kernel hands out pids below
+    pid_max, so unlike the pid of an exited child it cannot be reused by a process started meanwhile."""
+    return int(Path("/proc/sys/kernel/pid_max").read_text())
 
 
 def test_last_is_swapped_in_one_rename_and_never_missing(tmp_path):

@@ -3,7 +3,6 @@ asserted for `sodp` in our own words: what LeRobot's suite checks of every polic
 
 import inspect
 
-import torch
 from lerobot.configs import FeatureType
 from lerobot.policies.factory import get_policy_class, make_policy_config
 from lerobot.utils.feature_utils import dataset_to_policy_features
@@ -45,11 +44,3 @@ def test_policy_defaults_build_from_a_dataset_with_a_camera():
     policy = get_policy_class("sodp")(_config_from_features())
     assert policy.observation_keys == ["observation.state"]
     assert policy.config.action_feature.shape == (6,)
-
-
-def test_save_and_load_pretrained_is_exact(tmp_path):
-    cfg = _config_from_features()
-    policy = SODPPolicy(cfg)
-    policy.save_pretrained(tmp_path / "saved")
-    loaded = SODPPolicy.from_pretrained(tmp_path / "saved", config=cfg)
-    torch.testing.assert_close(list(policy.parameters()), list(loaded.parameters()), rtol=0, atol=0)

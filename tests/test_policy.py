@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from helpers import make_config
@@ -62,25 +64,28 @@ def test_forward_returns_scalar_loss_and_checks_action_shape():
 
 
 def test_select_action_plans_once_per_chunk_and_executes_in_order(monkeypatch):
+    """A spy on the real planner: each chunk it plans is executed step by step, in order, before the next
+    is planned, and a reset drops what is left of a chunk."""
     cfg = make_config(n_obs_steps=2, horizon=8, n_action_steps=4)
     policy = SODPPolicy(cfg).eval()
-    calls = []
-    chunk = torch.arange(4 * 4, dtype=torch.float32).view(1, 4, 4)
+    planned = []
     original = policy.predict_action_chunk
 
     def spy(batch, noise=None):
-        calls.append(len(policy._queues[ACTION]))
-        original(batch, noise)  # exercise the real path too
+        chunk = original(batch, noise)
+        planned.append(chunk.clone())
         return chunk
 
     monkeypatch.setattr(policy, "predict_action_chunk", spy)
     actions = [policy.select_action({OBS_STATE: torch.full((1, 39), float(i))}) for i in range(8)]
-    assert len(calls) == 2
+    assert len(planned) == 2 and all(c.shape == (1, 4, 4) for c in planned)
+    assert not torch.equal(planned[0], planned[1])  # the second chunk is a new plan
     for i, a in enumerate(actions):
-        assert torch.equal(a, chunk[:, i % 4])
+        assert torch.equal(a, planned[i // 4][:, i % 4]), i
+    policy.select_action({OBS_STATE: torch.zeros(1, 39)})
     policy.reset()
     policy.select_action({OBS_STATE: torch.zeros(1, 39)})
-    assert len(calls) == 3
+    assert len(planned) == 4  # a chunk after the reset, though 3 actions of the third were left
 
 
 def test_observation_window_pads_with_first_observation_then_slides():
@@ -190,9 +195,14 @@ def test_std_floor_bounds_log_prob_of_last_step():
 def test_pointcloud_input_is_encoded_and_not_normalised_by_default():
     cfg = make_config(with_pointcloud=True)
     policy = SODPPolicy(cfg)
-    assert policy.model.pointcloud_encoder is not None
-    loss, _ = policy.forward(fixed_batch(cfg))
-    assert torch.isfinite(loss)
+    batch = fixed_batch(cfg)
+    moved = {**batch, OBS_POINTCLOUD: batch[OBS_POINTCLOUD] + 1.0}
+    losses = []
+    for b in (batch, batch, moved):  # the same noise and timesteps each time
+        torch.manual_seed(0)
+        losses.append(policy.forward(b)[0].item())
+    assert all(map(math.isfinite, losses)) and losses[0] == losses[1]
+    assert losses[2] != losses[0]  # the points reach the loss through the encoder
     stats = {
         OBS_STATE: {"min": torch.zeros(39), "max": torch.ones(39)},
         OBS_POINTCLOUD: {"min": torch.zeros(3), "max": torch.full((3,), 10.0)},

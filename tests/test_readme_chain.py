@@ -4,11 +4,13 @@ values of the budget flags the README itself shows are made tiny."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 from helpers import REPO_ROOT, VENV_BIN
@@ -80,6 +82,26 @@ def test_readme_commands_run_verbatim_in_order(tmp_path):
     }
     for command in readme_commands():
         args = tiny(command)
+        evals_before = set(tmp_path.rglob("eval_info.json"))
         res = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1800)
         assert res.returncode == 0, f"{command}\n{res.stderr[-3000:]}"
         assert "Traceback" not in res.stderr, f"{command}\n{res.stderr[-3000:]}"
+        assert_wrote_its_outputs(args, tmp_path, evals_before)
+
+
+def assert_wrote_its_outputs(args: list[str], cwd: Path, evals_before: set[Path]) -> None:
+    """What the command says it writes is there: a dataset at --root, a checkpoint (train, fine-tune) or
+    files (collect) at --output_dir, a new eval_info.json with scored episodes (lerobot-eval)."""
+    flags = dict(a.removeprefix("--").split("=", 1) for a in args[1:] if a.startswith("--") and "=" in a)
+    if "root" in flags:
+        info = json.loads((cwd / flags["root"] / "meta" / "info.json").read_text())
+        assert info["total_episodes"] >= 1 and info["total_frames"] >= 1, args
+    if "output_dir" in flags:
+        out = cwd / flags["output_dir"]
+        if args[0] in ("lerobot-sodp-train", "lerobot-sodp-finetune"):
+            assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file(), args
+        else:
+            assert any(p.is_file() and p.stat().st_size > 0 for p in out.rglob("*")), args
+    if args[0] == "lerobot-eval":
+        (new,) = set(cwd.rglob("eval_info.json")) - evals_before
+        assert json.loads(new.read_text())["overall"]["n_episodes"] >= 1, args

@@ -259,6 +259,88 @@ def test_ray_executor_runs_a_tiny_plan_on_a_local_instance(tmp_path):
     assert Ledger(results / "steps").entry("d")["name"] == "d"
 
 
+def _alive(pid: int) -> bool:
+    """Whether `pid` runs (a killed orphan may stay a zombie until its new parent reaps it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_ray_worker_killed_mid_step_is_redone_from_a_clean_folder(tmp_path):
+    """SIGKILL the Ray worker running step `a` while its command runs: Ray runs the task again, which ends
+    the orphaned command and removes what it wrote first; `a` finishes once, with its whole output and
+    nothing of the killed attempt's, its dependent `b` reads that output, and the ledger commits each step
+    once."""
+    import os
+    import signal
+    import threading
+
+    from eval.reproduce_lib.executors import RayExecutor
+
+    repo = _repo(tmp_path / "repo")
+    results, attempts = repo / "results", tmp_path / "attempts"
+    attempts.mkdir()
+    out_a, out_b = step_dir(results / "work", "a") / "out", step_dir(results / "work", "b") / "out.txt"
+    code_a = (
+        "import os, pathlib, time\n"
+        f"attempts, out = pathlib.Path({str(attempts)!r}), pathlib.Path({str(out_a)!r})\n"
+        "n = len(list(attempts.iterdir()))\n"
+        "out.mkdir()\n"  # a leftover out/ of the killed attempt would make this fail
+        "(out / 'partial.txt').write_text('half')\n"
+        "(attempts / str(n)).write_text(f'{os.getpid()} {os.getppid()}')\n"  # the command, its Ray worker
+        "if n == 0:\n"
+        "    time.sleep(3600)\n"  # the first attempt is killed here
+        "(out / 'partial.txt').unlink()\n"
+        "(out / 'whole.txt').write_text('whole')\n"
+    )
+    code_b = f"open({str(out_b)!r}, 'w').write(open({str(out_a / 'whole.txt')!r}).read() + '!')"
+    steps = [
+        Step("a", [sys.executable, "-c", code_a], keep=("out",), provides=("out",)),
+        Step("b", [sys.executable, "-c", code_b], deps=("a",), keep=("out.txt",)),
+    ]
+    killed: list[int] = []
+
+    def kill_first_attempt() -> None:
+        first = attempts / "0"
+        for _ in range(6000):  # until the first attempt has started (bounded at 10 min)
+            if first.exists() and first.read_text().count(" ") == 1:
+                command, worker = map(int, first.read_text().split())
+                killed.extend((command, worker))
+                os.kill(worker, signal.SIGKILL)
+                return
+            threading.Event().wait(0.1)
+
+    killer = threading.Thread(target=kill_first_attempt, daemon=True)
+    executor = RayExecutor(num_cpus=2)
+    try:
+        killer.start()
+        logs: list[str] = []
+        status = run_steps(
+            steps,
+            results / "work",
+            2,
+            ledger=Ledger(results / "steps", commit=True, log=lambda _: None),
+            executor=executor,
+            log=logs.append,
+            poll_s=0.05,
+        )
+    finally:
+        executor.close()
+        killer.join(timeout=1)
+    assert killed, "the first attempt of `a` never started: nothing was killed"
+    assert status == {"a": "done", "b": "done"}, logs
+    assert sorted(p.name for p in attempts.iterdir()) == ["0", "1"]  # killed once, redone once
+    assert not _alive(killed[0]) and not _alive(killed[1])  # the orphaned command was ended too
+    assert sorted(p.name for p in out_a.iterdir()) == ["whole.txt"]
+    assert sorted(p.name for p in (results / "steps" / "a" / "out").iterdir()) == ["whole.txt"]
+    assert out_b.read_text() == "whole!"
+    assert [line.split()[1] for line in logs if line.startswith("[done]")] == ["a", "b"]
+    for name in ("a", "b"):
+        commits = _git(repo, "log", "--format=%s", "--", f"results/steps/{name}").splitlines()
+        assert len(commits) == 1 and commits[0].startswith(f"reproduce results: {name} finished"), commits
+
+
 def test_reproduce_cli_takes_the_executor_and_ledger_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
         rp.main(["--preset=smoke", "--executor=slurm"])

@@ -9,9 +9,15 @@ machine).
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -56,25 +62,66 @@ class LocalExecutor:
         pass
 
 
-def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: str) -> int:
-    """The body of one Ray task: run the command, stop it when the task is cancelled."""
+ATTEMPT = ".ray_attempt.json"  # in the step folder: the process group of the attempt running there
+
+
+def _end_attempt(folder: Path) -> None:
+    """SIGKILL the process group of an attempt whose Ray worker is gone (a killed worker orphans its
+    command, which would go on writing into the folder), and wait until its leader has exited."""
+    try:
+        pgid = json.loads((folder / ATTEMPT).read_text())["pgid"]
+    except (OSError, ValueError, KeyError):
+        return
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pgid, signal.SIGKILL)
+    deadline = time.monotonic() + 60
+    while _running(pgid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    (folder / ATTEMPT).unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    """Whether `pid` exists and is not a zombie (a killed orphan stays one until its new parent reaps it)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: str, fresh: list[str]) -> int:
+    """The body of one Ray task (run again by Ray when its worker dies): end what an earlier attempt left
+    running, remove what it wrote (everything in the step folder but `fresh`, the files there before the
+    first attempt), run the command in its own process group, and stop it when the task is cancelled."""
+    folder = Path(log_path).parent
+    if (folder / ATTEMPT).exists():
+        _end_attempt(folder)
+        for item in folder.iterdir():
+            if item.name not in fresh:
+                shutil.rmtree(item) if item.is_dir() and not item.is_symlink() else item.unlink()
     with open(log_path, "w") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **env}, cwd=cwd)
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **env}, cwd=cwd,
+                                start_new_session=True)  # fmt: skip
+        (folder / ATTEMPT).write_text(json.dumps({"pgid": proc.pid}))
         try:
-            return proc.wait()
+            code = proc.wait()
         except BaseException:  # ray.cancel raises KeyboardInterrupt in the task: the command must end too
             _terminate(proc)
             raise
+    (folder / ATTEMPT).unlink(missing_ok=True)
+    return code
 
 
 class RayExecutor:
     """Steps as Ray tasks with `num_cpus` = the step's cores and `num_gpus` = its GPUs. `address` is passed to
     `ray.init` ('auto' joins the cluster this machine is part of; None starts a local instance of
-    `num_cpus` cores)."""
+    `num_cpus` cores, in a temporary folder of its own). A step whose worker dies (killed, out of memory, a
+    lost node) is run again from a clean step folder, up to `max_retries` times; a command that exits
+    non-zero is a failed step, not retried."""
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+    def __init__(self, address: str | None = None, num_cpus: int | None = None, max_retries: int = 3):
         try:
             import ray
         except ImportError:
@@ -82,14 +129,25 @@ class RayExecutor:
                 "eval.reproduce: --executor=ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
             ) from None
         self.ray = ray
+        self.max_retries = max_retries
         self._owns = not ray.is_initialized()
+        self._temp_dir = None
         if self._owns:
-            kwargs = {"address": address} if address else {"num_cpus": num_cpus}
+            if address:
+                kwargs = {"address": address}
+            else:
+                # "local": never join a cluster found through RAY_ADDRESS or /tmp/ray; an own short
+                # folder (Ray's socket paths must stay short): no session, socket or lock is shared with
+                # another local instance on this machine
+                self._temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
+                kwargs = {"address": "local", "num_cpus": num_cpus, "_temp_dir": self._temp_dir}
             for attempt in range(3):
                 try:
                     ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
                     break
-                except Exception as e:  # Ray gives its raylet a fixed 30 s to start: a busy machine misses it
+                except Exception as e:
+                    # Ray's own bound on its raylet's start is a constant of ray/_private/node.py
+                    # (raylet_start_wait_time_s), which a loaded machine can pass: start again
                     if "timed out during startup" not in str(e) or attempt == 2:
                         raise
                     ray.shutdown()
@@ -102,8 +160,10 @@ class RayExecutor:
 
     def start(self, cmd: list[str], env: dict[str, str], cwd: Path | None, log_path: Path, cpus: int,
               gpus: float) -> Any:  # fmt: skip
-        task = self._task.options(num_cpus=cpus, num_gpus=gpus, max_retries=0)
-        return task.remote(cmd, env, str(cwd) if cwd else None, str(log_path)), log_path
+        task = self._task.options(num_cpus=cpus, num_gpus=gpus, max_retries=self.max_retries,
+                                  retry_exceptions=False)  # fmt: skip
+        fresh = sorted(p.name for p in Path(log_path).parent.iterdir())  # cmd.txt and what `prepare` wrote
+        return task.remote(cmd, env, str(cwd) if cwd else None, str(log_path), fresh), log_path
 
     def poll(self, handle: Any) -> int | None:
         ref, log_path = handle
@@ -118,11 +178,12 @@ class RayExecutor:
             return 1
 
     def stop(self, handle: Any) -> None:
-        ref, _ = handle
+        ref, log_path = handle
         self.ray.cancel(ref)
         ready, _ = self.ray.wait([ref], timeout=60)
         if not ready:
-            self.ray.cancel(ref, force=True)
+            self.ray.cancel(ref, force=True)  # kills the worker, not the command's own process group
+            _end_attempt(Path(log_path).parent)
 
     def describe(self, handle: Any) -> str:
         return f"ray task {handle[0].task_id().hex()[:12]}"
@@ -130,6 +191,8 @@ class RayExecutor:
     def close(self) -> None:
         if self._owns:
             self.ray.shutdown()
+        if self._temp_dir is not None:
+            shutil.rmtree(self._temp_dir, ignore_errors=True)
 
 
 def make_executor(kind: str, address: str | None = None, num_cpus: int | None = None):

@@ -95,7 +95,7 @@ def train(run: FinetuneRun) -> Path | None:
                 run.stop_requested = True
                 break
         if run.stop_requested and last_saved_iteration != c.iteration:
-            path = save_run(run)  # interrupted during a rollout: the last completed iteration is saved
+            path, saved = save_run(run), True  # interrupted in a rollout: the last complete iteration
         if not saved:  # e.g. interrupted before the first iteration ended
             path = save_run(run)
     finally:
