@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from helpers import make_store, write_store
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from replay_data import write_flat, write_mtdiff
@@ -17,10 +18,15 @@ from lerobot_sodp.scripts.convert import ConvertConfig, convert
 
 MUTATIONS = ("truncate", "dtype", "shape", "nonfinite", "empty", "drop_key", "string")
 SEEDS = range(3)
+# Damage no reader may convert: an empty array, a missing key, strings for numbers; only the keys a reader
+# does without (success flags, next observations) may be dropped. A NaN or inf converts only where it is in
+# values the dataset leaves out (a point cloud's colours): no dataset holds one.
+REFUSED = ("empty", "drop_key", "string")
+OPTIONAL_KEYS = ("success", "next_observations")
 
 
-def _mutate_arrays(arrays: dict[str, np.ndarray], kind: str, rng: np.random.Generator) -> dict:
-    """One damaged copy of `arrays` (the key is picked at random)."""
+def _mutate_arrays(arrays: dict[str, np.ndarray], kind: str, rng: np.random.Generator) -> tuple[dict, str]:
+    """One damaged copy of `arrays` and the key damaged (picked at random)."""
     out = {k: np.array(v) for k, v in arrays.items()}
     key = sorted(out)[rng.integers(len(out))]
     value = out[key]
@@ -43,7 +49,7 @@ def _mutate_arrays(arrays: dict[str, np.ndarray], kind: str, rng: np.random.Gene
         del out[key]
     elif kind == "string":
         out[key] = np.full(value.shape, "x")
-    return out
+    return out, key
 
 
 def _truncate(path: Path, rng: np.random.Generator) -> None:
@@ -51,37 +57,43 @@ def _truncate(path: Path, rng: np.random.Generator) -> None:
     path.write_bytes(data[: int(rng.integers(1, len(data)))])
 
 
-def _mtdiff(tmp: Path, kind: str, rng: np.random.Generator) -> list[str]:
+def _mtdiff(tmp: Path, kind: str, rng: np.random.Generator) -> tuple[list[str], str | None]:
     src = write_mtdiff(tmp / "in", {"reach-v2": [10, 10, 10]})
     target = tmp / "in" / "reach-v2" / f"{rng.integers(3)}.npz"
+    key = None
     if kind == "truncate":
         _truncate(target, rng)
     else:
-        np.savez_compressed(target, **_mutate_arrays(src["reach-v2"][int(target.stem)], kind, rng))
-    return ["--format=mtdiff", f"--input={tmp / 'in'}"]
+        damaged, key = _mutate_arrays(src["reach-v2"][int(target.stem)], kind, rng)
+        np.savez_compressed(target, **damaged)
+    return ["--format=mtdiff", f"--input={tmp / 'in'}"], key
 
 
-def _flat(tmp: Path, kind: str, rng: np.random.Generator) -> list[str]:
+def _flat(tmp: Path, kind: str, rng: np.random.Generator) -> tuple[list[str], str | None]:
     path = tmp / "in" / "reach-v3.npz"
     arrays = write_flat(path, [10, 10])
+    key = None
     if kind == "truncate":
         _truncate(path, rng)
     else:
-        np.savez(path, **_mutate_arrays(arrays, kind, rng))
-    return ["--format=flat", f"--input={path}"]
+        damaged, key = _mutate_arrays(arrays, kind, rng)
+        np.savez(path, **damaged)
+    return ["--format=flat", f"--input={path}"], key
 
 
-def _dp3_zarr(tmp: Path, kind: str, rng: np.random.Generator) -> list[str]:
+def _dp3_zarr(tmp: Path, kind: str, rng: np.random.Generator) -> tuple[list[str], str | None]:
     store = tmp / "hammer.zarr"
     arrays = make_store(store, 3)
     arrays.pop("data/img")
+    key = None
     if kind == "truncate":
         chunks = sorted(p for p in store.rglob("*") if p.is_file() and p.name != "zarr.json")
         _truncate(chunks[rng.integers(len(chunks))], rng)
     else:
         shutil.rmtree(store)
-        write_store(store, 3, _mutate_arrays(arrays, kind, rng))
-    return ["--format=dp3_zarr", f"--input={store}", "--task=hammer"]
+        damaged, key = _mutate_arrays(arrays, kind, rng)
+        write_store(store, 3, damaged)
+    return ["--format=dp3_zarr", f"--input={store}", "--task=hammer"], key
 
 
 SB3_ARRAYS = ("observations", "actions", "rewards", "dones")
@@ -103,11 +115,12 @@ def sb3_buffer(n_envs: int = 2, rows: int = 12, steps: int = 30, seed: int = 0):
     return buf
 
 
-def _sb3(tmp: Path, kind: str, rng: np.random.Generator) -> list[str]:
+def _sb3(tmp: Path, kind: str, rng: np.random.Generator) -> tuple[list[str], str | None]:
     path = tmp / "buffer.pkl"
     buf = sb3_buffer()
+    key = None
     if kind != "truncate":
-        damaged = _mutate_arrays({k: getattr(buf, k) for k in SB3_ARRAYS}, kind, rng)
+        damaged, key = _mutate_arrays({k: getattr(buf, k) for k in SB3_ARRAYS}, kind, rng)
         for key in SB3_ARRAYS:
             if key in damaged:
                 setattr(buf, key, damaged[key])
@@ -116,7 +129,7 @@ def _sb3(tmp: Path, kind: str, rng: np.random.Generator) -> list[str]:
     _pickle(path, buf)
     if kind == "truncate":
         _truncate(path, rng)
-    return _sb3_args(path)
+    return _sb3_args(path), key
 
 
 def _pickle(path: Path, obj) -> None:
@@ -141,7 +154,7 @@ def _config(args: list[str], root: Path) -> ConvertConfig:
 @pytest.mark.parametrize("reader", sorted(READERS))
 def test_damaged_source_gets_our_error_or_a_whole_dataset(tmp_path, reader, kind, seed):
     rng = np.random.default_rng([seed, MUTATIONS.index(kind), sorted(READERS).index(reader)])
-    args = READERS[reader](tmp_path, kind, rng)
+    args, key = READERS[reader](tmp_path, kind, rng)
     out = tmp_path / "out"
     out.mkdir()
     root = out / "ds"
@@ -154,9 +167,14 @@ def test_damaged_source_gets_our_error_or_a_whole_dataset(tmp_path, reader, kind
         return
     except Exception as err:  # noqa: BLE001  (any other exception is the failure this test looks for)
         pytest.fail(f"{reader}/{kind}: {type(err).__name__} instead of a SourceError: {err}")
+    if kind in REFUSED:
+        assert kind == "drop_key" and key.rsplit("/", 1)[-1] in OPTIONAL_KEYS, f"{kind} of '{key}' converted"
     ds = LeRobotDataset("local/fuzz", root=root)  # a mutation the reader accepts gives a whole dataset
     assert len(ds) > 0 and ds.meta.total_episodes > 0
-    assert np.isfinite(ds[0]["action"].numpy()).all()
+    for i in range(len(ds)):
+        for name, value in ds[i].items():
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                assert torch.isfinite(value).all(), f"{kind} of '{key}': frame {i} '{name}' is not finite"
 
 
 def _refused(tmp_path: Path, path: Path, *needles: str) -> str:

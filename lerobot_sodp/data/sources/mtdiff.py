@@ -91,7 +91,8 @@ def read_mtdiff(cfg) -> Source:
                 shape = shapes[key]
                 if not (len(shape) == 1 or (len(shape) == 2 and shape[1] == 1)):
                     raise SourceError(f"{path}: key '{key}' expected shape (T,), got {shape}")
-            check_lengths({k: np.empty(shapes[k][0]) for k in ["observations", "actions", *flat_keys]}, path)
+            checked = ["observations", "actions", *flat_keys, *({"next_observations"} & shapes.keys())]
+            check_lengths({k: np.empty(shapes[k][0]) for k in checked}, path)
             lengths.append(shapes["actions"][0])
         tasks.append(
             SourceTask(
