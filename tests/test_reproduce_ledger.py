@@ -272,6 +272,7 @@ def test_a_ray_worker_killed_mid_step_is_redone_from_a_clean_folder(tmp_path):
     the orphaned command and removes what it wrote first; `a` finishes once, with its whole output and
     nothing of the killed attempt's, its dependent `b` reads that output, and the ledger commits each step
     once."""
+    import contextlib
     import os
     import signal
     import threading
@@ -325,13 +326,17 @@ def test_a_ray_worker_killed_mid_step_is_redone_from_a_clean_folder(tmp_path):
             log=logs.append,
             poll_s=0.05,
         )
+        running = [pid for pid in killed if _alive(pid)]
     finally:
         executor.close()
         killer.join(timeout=1)
+        for pid in killed[:1]:  # a failed run must not leave the sleeping command behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
     assert killed, "the first attempt of `a` never started: nothing was killed"
     assert status == {"a": "done", "b": "done"}, logs
     assert sorted(p.name for p in attempts.iterdir()) == ["0", "1"]  # killed once, redone once
-    assert not _alive(killed[0]) and not _alive(killed[1])  # the orphaned command was ended too
+    assert running == []  # the orphaned command was ended too
     assert sorted(p.name for p in out_a.iterdir()) == ["whole.txt"]
     assert sorted(p.name for p in (results / "steps" / "a" / "out").iterdir()) == ["whole.txt"]
     assert out_b.read_text() == "whole!"

@@ -67,7 +67,8 @@ ATTEMPT = ".ray_attempt.json"  # in the step folder: the process group of the at
 
 def _end_attempt(folder: Path) -> None:
     """SIGKILL the process group of an attempt whose Ray worker is gone (a killed worker orphans its
-    command, which would go on writing into the folder), and wait until its leader has exited."""
+    command, which would go on writing into the folder), and wait until its leader has exited; nothing
+    when no attempt is recorded there."""
     try:
         pgid = json.loads((folder / ATTEMPT).read_text())["pgid"]
     except (OSError, ValueError, KeyError):
@@ -94,11 +95,10 @@ def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: st
     running, remove what it wrote (everything in the step folder but `fresh`, the files there before the
     first attempt), run the command in its own process group, and stop it when the task is cancelled."""
     folder = Path(log_path).parent
-    if (folder / ATTEMPT).exists():
-        _end_attempt(folder)
-        for item in folder.iterdir():
-            if item.name not in fresh:
-                shutil.rmtree(item) if item.is_dir() and not item.is_symlink() else item.unlink()
+    _end_attempt(folder)
+    for item in folder.iterdir():  # nothing on a first attempt
+        if item.name not in fresh:
+            shutil.rmtree(item) if item.is_dir() and not item.is_symlink() else item.unlink()
     with open(log_path, "w") as fh:
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **env}, cwd=cwd,
                                 start_new_session=True)  # fmt: skip
@@ -173,6 +173,7 @@ class RayExecutor:
         try:
             return int(self.ray.get(ref))
         except Exception as e:  # the task itself failed (worker lost, cancelled): the step failed, say why
+            _end_attempt(Path(log_path).parent)  # its last worker is gone, maybe not its command
             with open(log_path, "a") as fh:
                 fh.write(f"\n[ray] the task failed: {e}\n")
             return 1
