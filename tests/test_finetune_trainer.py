@@ -232,8 +232,8 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     finally:
         fresh.close()
     assert float(first["eval_success_rate"]) == expected["eval_success_rate"]
-    assert float(first["eval_return"]) == pytest.approx(expected["eval_return"], rel=1e-6)
-    assert float(last["eval_return"]) != pytest.approx(expected["eval_return"], rel=1e-6)  # after training
+    assert float(first["eval_return"]) == pytest.approx(expected["eval_return"], rel=1e-5)  # CSV: 6 digits
+    assert float(last["eval_return"]) != pytest.approx(expected["eval_return"], rel=1e-5)  # after training
     assert last["phase"] == "train" and last["eval_success_rate"] != ""  # and the final evaluation
 
 
