@@ -1,6 +1,8 @@
 """The fine-tune trainer on the toy target env (seconds per run) from a real lerobot-train checkpoint."""
 
 import copy
+import json
+import logging
 import math
 import os
 
@@ -193,6 +195,21 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_p
     assert all(r["explained_variance"] != "" and float(r["return_scale"]) > 0 for r in train_rows)
     assert_same_rows(rows, rows_b)
     assert (tmp_path / "part" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()
+
+
+def test_a_stop_in_a_rollout_writes_one_checkpoint_of_the_iteration_before(pretrained, tmp_path, caplog):
+    """What SIGINT/SIGTERM during the first rollout leaves (the handler sets `stop_requested`): the rollout
+    is dropped and the state before it is saved, once."""
+    run = build_run(make_cfg(pretrained, tmp_path / "run", reg="none", total_env_steps=64))
+    try:
+        run.stop_requested = True
+        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.checkpoint"):
+            path = train(run)
+    finally:
+        run.close()
+    saves = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Checkpoint ")]
+    assert saves == [f"Checkpoint {path}"] and run.counters.env_steps == 0
+    assert json.loads((path / "training_state" / "training_step.json").read_text())["step"] == 0
 
 
 def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
