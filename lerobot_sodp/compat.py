@@ -55,16 +55,20 @@ def env_features(env_cfg) -> dict[str, PolicyFeature]:
     return env_to_policy_features(env_cfg)
 
 
-def check_planner_fits_env(policy_cfg, env_cfg, planner: str) -> None:
-    """ValueError naming both sides when the env lacks an input of the planner or has other widths."""
+def check_planner_fits_env(
+    policy_cfg, env_cfg, planner: str, wanted: Mapping[str, PolicyFeature] | None = None
+) -> None:
+    """ValueError naming both sides when the env lacks an input of the planner or has other widths.
+    `wanted`: the policy's inputs and action (None: an SODP planner's, `planner_features`)."""
     given = env_features(env_cfg)
-    problems = feature_mismatches(planner_features(policy_cfg), given)
+    wanted = planner_features(policy_cfg) if wanted is None else wanted
+    problems = feature_mismatches(wanted, given)
     if problems:
         task = getattr(env_cfg, "task", None)
         env = f"--env.type={env_cfg.type}" + (f" --env.task={task}" if task else "")
         raise ValueError(
             f"The planner {planner} does not fit {env}: " + "; ".join(problems) + ". "
-            f"The planner takes {describe(planner_features(policy_cfg))}; the env gives {describe(given)}. "
+            f"The planner takes {describe(wanted)}; the env gives {describe(given)}. "
             "Fine-tune or evaluate a planner pre-trained on this env's observations and actions."
         )
 

@@ -19,8 +19,14 @@ EpsFn = Callable[[Tensor, int, Tensor], Tensor]
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
+POSTERIORS = ("ddim", "ddpm")
+
+
 class NoiseSchedule:
-    """abar_k of a DDPM schedule (computed by diffusers, the well-kept reference) and DDIM step spacing."""
+    """abar_k of a DDPM schedule (computed by diffusers, the well-kept reference), DDIM step spacing, and the
+    reverse step's family: `ddim` (Song et al.'s step, stochasticity eta) or `ddpm` (the DDPM posterior
+    q(a^{t_prev} | a^t, a^0) at the predicted a^0, as diffusers' DDPMScheduler steps; eta scales its std,
+    1 = the scheduler's own)."""
 
     def __init__(
         self,
@@ -30,19 +36,25 @@ class NoiseSchedule:
         beta_end: float = 0.02,
         clip_sample: bool = True,
         clip_sample_range: float = 1.0,
+        posterior: str = "ddim",
+        alphas_cumprod: Tensor | None = None,
     ):
-        from diffusers import DDPMScheduler
+        if posterior not in POSTERIORS:
+            raise ValueError(f"posterior must be one of {POSTERIORS}, got '{posterior}'")
+        if alphas_cumprod is None:
+            from diffusers import DDPMScheduler
 
-        ref = DDPMScheduler(
-            num_train_timesteps=num_train_timesteps,
-            beta_schedule=beta_schedule,
-            beta_start=beta_start,
-            beta_end=beta_end,
-        )
-        self.num_train_timesteps = num_train_timesteps
-        self.alphas_cumprod = ref.alphas_cumprod.to(torch.float32)
+            alphas_cumprod = DDPMScheduler(
+                num_train_timesteps=num_train_timesteps,
+                beta_schedule=beta_schedule,
+                beta_start=beta_start,
+                beta_end=beta_end,
+            ).alphas_cumprod
+        self.num_train_timesteps = len(alphas_cumprod)
+        self.alphas_cumprod = alphas_cumprod.detach().to("cpu", torch.float32).clone()
         self.clip_sample = clip_sample
         self.clip_sample_range = clip_sample_range
+        self.posterior = posterior
 
     @classmethod
     def from_config(cls, config) -> NoiseSchedule:
@@ -86,9 +98,19 @@ class NoiseSchedule:
             x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
         variance = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)  # eq. 16 / eta^2
         sigma = eta * math.sqrt(max(variance, 0.0))
-        direction = math.sqrt(max(1.0 - abar_prev - sigma**2, 0.0)) * eps  # eq. 12, "direction to x_t"
-        mean = math.sqrt(abar_prev) * x0 + direction
-        return mean, max(sigma, min_std)
+        return self._mean(x0, eps, x_t, abar_t, abar_prev, sigma), max(sigma, min_std)
+
+    def _mean(self, x0: Tensor, eps: Tensor, x_t: Tensor, abar_t, abar_prev, sigma) -> Tensor:
+        """The step's mean from the (clipped) predicted x_0; the abars and sigma are numbers (one step) or
+        tensors broadcastable to x_t (a batch of pairs)."""
+        if self.posterior == "ddpm":  # Ho et al. 2020, eq. 7, as diffusers' DDPMScheduler.step
+            beta = 1.0 - abar_t / abar_prev
+            x0_coeff = abar_prev**0.5 * beta / (1.0 - abar_t)
+            x_t_coeff = (abar_t / abar_prev) ** 0.5 * (1.0 - abar_prev) / (1.0 - abar_t)
+            return x0_coeff * x0 + x_t_coeff * x_t
+        rest = 1.0 - abar_prev - sigma**2
+        rest = rest.clamp(min=0.0) if isinstance(rest, Tensor) else max(rest, 0.0)
+        return abar_prev**0.5 * x0 + rest**0.5 * eps  # eq. 12, "direction to x_t"
 
     def pair_distribution(
         self, eps: Tensor, x_t: Tensor, t: Tensor, t_prev: Tensor, eta: float, min_std: float
@@ -107,9 +129,7 @@ class NoiseSchedule:
             x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
         variance = ((1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)).clamp(min=0.0)
         sigma = eta * variance.sqrt()
-        direction = (1.0 - abar_prev - sigma**2).clamp(min=0.0).sqrt() * eps
-        mean = abar_prev.sqrt() * x0 + direction
-        return mean, sigma.clamp(min=min_std)
+        return self._mean(x0, eps, x_t, abar_t, abar_prev, sigma), sigma.clamp(min=min_std)
 
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""

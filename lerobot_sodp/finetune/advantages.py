@@ -161,7 +161,7 @@ class TaskReturnScalers:
 
 def critic_values(run: FinetuneRun, obs: dict[str, Tensor]) -> Tensor:
     """V of observation windows with any leading shape (..., T_o, ...) -> (...)."""
-    keys = run.policy.config.state_input_keys
+    keys = run.critic_keys
     lead = obs[keys[0]].shape[: -len(run.obs_shapes[keys[0]])]
     flat = {k: obs[k].reshape(-1, *run.obs_shapes[k]).to(run.device) for k in keys}
     return run.critic(StateCritic.features(flat, keys)).cpu().view(lead)

@@ -16,10 +16,11 @@ from lerobot.configs import parser
 from lerobot.configs.default import WandBConfig
 from lerobot.configs.policies import PreTrainedConfig
 
-from lerobot_sodp.compat import check_planner_fits_dataset, check_planner_fits_env
+from lerobot_sodp.compat import check_planner_fits_dataset
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
 from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir, pretrained_dir
+from lerobot_sodp.finetune.policies import policy_kind
 from lerobot_sodp.finetune.precision import PRECISIONS
 from lerobot_sodp.finetune.tasks import assign_tasks
 
@@ -77,6 +78,13 @@ class FinetuneConfig:
     # too); fewer than pre-training used costs proportionally less in the rollout and the update (DPPO
     # fine-tunes 5). None = the planner's own num_inference_steps.
     ddim_steps: int | None = 5
+    # DDIM eta of the stochastic sampler whose chain is fine-tuned (with a DDPM-scheduled DiffusionPolicy: the
+    # factor on the DDPM posterior's std, 1 = the scheduler's own). None = the policy's own (SODP:
+    # --policy.chain_eta), else DPPO's 1.0 (a LeRobot DiffusionPolicy, whose config has none).
+    chain_eta: float | None = None
+    # Floor of that sampler's per-denoising-step std (> 0: PPO needs the last step's log-prob). None = the
+    # policy's own (SODP: --policy.chain_min_std), else DPPO's 0.1.
+    chain_min_std: float | None = None
     # Precision of the denoiser's forward in the update: `bf16` autocast (weights, optimizer state, log-probs
     # and losses stay fp32), `fp32`, or `auto` = bf16 where the device multiplies bf16 natively (CUDA with
     # bf16; CPUs with AMX or AVX512-BF16), else fp32. The rollout's sampler and evaluation run fp32.
@@ -245,6 +253,10 @@ class FinetuneConfig:
             raise ValueError(f"--finetune.precision must be one of {PRECISIONS}, got '{self.precision}'.")
         if self.noise_clip is not None and self.noise_clip <= 0:
             raise ValueError(f"--finetune.noise_clip must be > 0 (or None), got {self.noise_clip}.")
+        for name in ("chain_eta", "chain_min_std"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"--finetune.{name} must be >= 0 (or None), got {value}.")
         if self.target_kl is not None and self.target_kl <= 0:
             raise ValueError(f"--finetune.target_kl must be > 0 (or None), got {self.target_kl}.")
 
@@ -342,16 +354,7 @@ class FinetunePipelineConfig:
         if len(set(tasks)) != len(tasks):
             raise ValueError(f"--env.task names a task more than once: {tasks}")
         assign_tasks(tasks, self.finetune.n_envs)  # every task needs an env
-        if self.policy.type != "sodp":
-            raise ValueError(
-                f"lerobot-sodp-finetune fine-tunes SODP policies; --policy.path is '{self.policy.type}'."
-            )
-        if self.policy.chain_min_std <= 0:
-            raise ValueError(
-                "--policy.chain_min_std (the sampler's per-denoising-step std floor in fine-tuning) must be "
-                "> 0: PPO needs the log-prob of the last step, whose DDIM variance is 0; got "
-                f"{self.policy.chain_min_std}."
-            )
+        kind = policy_kind(self.policy)
         ddim, train_steps = self.finetune.ddim_steps, self.policy.num_train_timesteps
         if ddim is not None and not 1 <= ddim <= train_steps:
             raise ValueError(
@@ -367,8 +370,7 @@ class FinetunePipelineConfig:
             )
         if self.output_dir is None:
             raise ValueError("Give --output_dir=<run folder>.")
-        planner = f"--policy.path={self.policy.pretrained_path}"
-        check_planner_fits_env(self.policy, self.env, planner)
+        kind.validate(self)
         if self.finetune.reg == "pretrain":
             from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
@@ -389,7 +391,7 @@ class FinetunePipelineConfig:
     @property
     def chain_steps(self) -> int:
         """DDIM steps of the fine-tuned chain: --finetune.ddim_steps, else the planner's own."""
-        return self.finetune.ddim_steps or self.policy.num_inference_steps
+        return self.finetune.ddim_steps or self.policy.num_inference_steps or self.policy.num_train_timesteps
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:

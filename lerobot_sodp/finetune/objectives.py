@@ -2,10 +2,11 @@
 and the regularisers `bc | kl | pretrain` (`none` adds nothing); the state critic of the GAE advantage
 and its loss.
 
-Small pure functions over tensors; the trainer composes them. The regularisers call the same methods as
-pre-training (`SODPPlanner.loss`) and the sampler (`NoiseSchedule.step_distribution`), so what is
-regularised is exactly what the policy samples from. Every term is a mean per action dimension (and per
-denoising step), so that lambda weighs them alike.
+Small pure functions over tensors; the trainer composes them. `model` is any `finetune.chain.Denoiser`.
+The regularisers call the same methods as pre-training (`model.loss`: SODPPlanner's, or LeRobot's
+DiffusionModel.compute_loss) and the sampler (`NoiseSchedule.step_distribution`), so what is regularised is
+exactly what the policy samples from. Every term is a mean per action dimension (and per denoising step), so
+that lambda weighs them alike.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from lerobot_sodp.modeling_sodp import SODPPlanner
+from lerobot_sodp.finetune.chain import Denoiser
 
 
 def denoising_clip_schedule(n_steps: int, clip_eps: float, clip_eps_base: float, rate: float) -> Tensor:
@@ -72,34 +73,39 @@ def ppo_loss(
     return loss, stats
 
 
-def bc_loss(model: SODPPlanner, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
+def bc_loss(model: Denoiser, obs: dict[str, Tensor], chunks: Tensor) -> Tensor:
     """L_BC: the pre-training loss L_pre (the same method) on (observation window, a^0) pairs of the target
     buffer."""
     return model.loss(obs, chunks)
 
 
 def pair_kl_to_reference(
-    model: SODPPlanner,
-    ref: SODPPlanner,
+    model: Denoiser,
+    ref: Denoiser,
     obs: dict[str, Tensor],
     x_t: Tensor,
     t: Tensor,
     t_prev: Tensor,
     autocast=None,
+    eta: float | None = None,
+    min_std: float | None = None,
 ) -> Tensor:
     """Per-step Gaussian KL(pi_theta || pi_ref) at (state, denoising step) pairs, a mean per action dimension
     over the pairs (the scale of the PPO term and of L_BC, so lambda means the same for every regulariser).
 
     Both step distributions share the std (it depends on the schedule only), so
     KL = ||mu - mu_ref||^2 / (2 std^2), here divided by the H x A dims of the chunk. `autocast` is the
-    denoiser's precision context (`FineTunedChain.autocast`)."""
-    cfg, schedule = model.config, model.schedule
+    denoiser's precision context (`FineTunedChain.autocast`); `eta` / `min_std` the chain's sampler
+    (`FineTunedChain.sampler`; None: an SODP planner's own chain_eta / chain_min_std)."""
+    schedule = model.schedule
+    eta = model.config.chain_eta if eta is None else eta
+    min_std = model.config.chain_min_std if min_std is None else min_std
     with autocast if autocast is not None else contextlib.nullcontext():
         eps = model.eps_batched(x_t, t, model.encode(obs))
         with torch.no_grad():
             ref_eps = ref.eps_batched(x_t, t, ref.encode(obs))
-    mean, std = schedule.pair_distribution(eps, x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std)
-    ref_mean, _ = schedule.pair_distribution(ref_eps, x_t, t, t_prev, cfg.chain_eta, cfg.chain_min_std)
+    mean, std = schedule.pair_distribution(eps, x_t, t, t_prev, eta, min_std)
+    ref_mean, _ = schedule.pair_distribution(ref_eps, x_t, t, t_prev, eta, min_std)
     return ((mean - ref_mean).pow(2) / (2.0 * std**2)).flatten(1).mean(dim=1).mean()
 
 

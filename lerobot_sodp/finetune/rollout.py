@@ -62,7 +62,6 @@ def collect(
     The groups are pipelined: group g's chunk t is sampled while the other groups' chunks are executing.
     Returns the episodes that ended in this rollout: [{"env", "success", "return", "length"}].
     """
-    cfg = chain.model.config
     episodes: list[dict] = []
     for vec, sl in zip(envs.groups, envs.slices, strict=True):
         vec.reset_async(seeds[sl])
@@ -104,7 +103,7 @@ def collect(
                     in_flight[g] = False
                     finish(g, t - 1)
                 chains, log_probs = chain.sample(obs[g])
-                actions = postprocessor(chains[:, -1, cfg.executed_slice])
+                actions = postprocessor(chains[:, -1, chain.sampler.executed])
                 vec.step_async(actions.cpu().numpy())
                 in_flight[g] = True
                 for k in storage.obs:

@@ -31,6 +31,7 @@ from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
 from lerobot_sodp.finetune.counters import RunCounters
 from lerobot_sodp.finetune.distributed import Processes
 from lerobot_sodp.finetune.metrics import MetricsLog, per_task_metric_columns
+from lerobot_sodp.finetune.policies import FinetunePolicy, policy_kind
 from lerobot_sodp.finetune.precision import flush_denormals, resolve_precision
 from lerobot_sodp.finetune.rollout import ObservationAdapter
 from lerobot_sodp.finetune.storage import RolloutStorage
@@ -50,6 +51,7 @@ class FinetuneRun:
     resumed_from: Path | None  # the checkpoint this run continued from; None: started from the planner
     # ---- policy and the fine-tuned chain
     policy: torch.nn.Module
+    parts: FinetunePolicy  # the policy's denoiser, sampler and keys (`finetune/policies.py`)
     preprocessor: Callable
     postprocessor: Callable
     adapter: ObservationAdapter
@@ -102,8 +104,6 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
     from `resumed_from`, the answer of `checkpoint.check_start`, which runs here unless the caller ran it)."""
     from accelerate import Accelerator
 
-    from lerobot_sodp.modeling_sodp import SODPPolicy
-
     if resumed_from is _UNCHECKED:
         resumed_from = checkpoint.check_start(cfg)
     ft, env_cfg = cfg.finetune, cfg.env
@@ -125,10 +125,8 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
         f"chain of {cfg.chain_steps} DDIM steps (the planner's own: {own_steps}); denoiser precision "
         f"{precision} in the update, fp32 in the rollout and evaluation"
     )
-    policy = SODPPolicy.from_pretrained(load_from, config=cfg.policy).to(device)
-    if resumed_from is None:
-        policy.load_ema_into_model()  # fine-tune the weights the checkpoint is evaluated with
-    policy.copy_weights_to_ema()
+    parts = policy_kind(cfg.policy).load(cfg, load_from, resumed_from is not None, device)
+    policy = parts.policy
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
         policy.config,
@@ -137,16 +135,17 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
     )
     pcfg = policy.config
     chain = FineTunedChain(
-        policy.model,
+        parts.denoiser,
         ft.ft_denoising_steps,
-        log_prob_mask=_log_prob_mask(ft, pcfg, device),
+        log_prob_mask=_log_prob_mask(ft, pcfg, parts.sampler.executed, device),
         noise_clip=ft.noise_clip,
         log_prob_clamp=(ft.logprob_min, None) if ft.logprob_min is not None else None,
         precision=precision,
+        sampler=parts.sampler,
     )
-    obs_keys = policy.observation_keys
+    obs_keys = parts.observation_keys
     obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in obs_keys}
-    chain_shape = (pcfg.num_inference_steps + 1, pcfg.horizon, pcfg.action_feature.shape[0])
+    chain_shape = (chain.num_steps + 1, *parts.denoiser.chunk_shape)
     n_ft = len(chain.ft_indices)
     base = ft.clip_eps if ft.clip_eps_base is None else ft.clip_eps_base
 
@@ -155,13 +154,13 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
     env_tasks = assign_tasks(tasks, ft.n_envs)
 
     # ---- Optimizers (planner and critic apart), critic, reward scale, target buffer, pre-training data
-    planner_params = list(policy.model.parameters())
+    planner_params = list(parts.denoiser.parameters())
     optimizers = {"planner": torch.optim.Adam(planner_params, lr=ft.lr, eps=1e-5)}
     critic, critic_params = None, []
     if ft.uses_critic:
-        if not pcfg.state_input_keys:
+        if not parts.critic_keys:
             raise ValueError("--finetune.advantage=gae needs a state observation for the critic")
-        in_dim = sum(math.prod(obs_shapes[k]) for k in pcfg.state_input_keys)
+        in_dim = sum(math.prod(obs_shapes[k]) for k in parts.critic_keys)
         with torch.random.fork_rng(devices=[]):  # the same initial critic on every process
             torch.manual_seed(cfg.seed)
             critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(device)
@@ -178,14 +177,14 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
     train_env = make_train_envs()
     run = FinetuneRun(
         cfg=cfg, ft=ft, env_cfg=env_cfg, procs=procs, device=device, output_dir=Path(cfg.output_dir),
-        resumed_from=resumed_from, policy=policy, preprocessor=preprocessor, postprocessor=postprocessor,
-        adapter=adapter, chain=chain, precision=precision, obs_shapes=obs_shapes,
+        resumed_from=resumed_from, policy=policy, parts=parts, preprocessor=preprocessor,
+        postprocessor=postprocessor, adapter=adapter, chain=chain, precision=precision, obs_shapes=obs_shapes,
         clip_eps=obj.denoising_clip_schedule(n_ft, ft.clip_eps, base, ft.clip_eps_rate).to(device),
         step_weights=obj.denoising_discount(n_ft, ft.gamma_denoising).to(device),
         log_prob_scale=1.0 / chain.log_prob_dims if ft.logprob_reduction == "mean" else 1.0,
         tasks=tasks, env_tasks=env_tasks, task_envs=envs_by_task(env_tasks),
         planner_params=planner_params, critic=critic, critic_params=critic_params,
-        critic_keys=list(pcfg.state_input_keys), optimizers=optimizers,
+        critic_keys=list(parts.critic_keys), optimizers=optimizers,
         return_scaler=TaskReturnScalers(tasks, ft.gamma) if ft.running_reward_scale else None,
         target=(
             TaskTargetBuffers(tasks, ft.target_size, obs_shapes, chain_shape[1:]) if ft.uses_target_buffer
@@ -214,12 +213,12 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
     return run
 
 
-def _log_prob_mask(ft: FinetuneConfig, pcfg, device: torch.device) -> torch.Tensor | None:
+def _log_prob_mask(ft: FinetuneConfig, pcfg, executed: slice, device: torch.device) -> torch.Tensor | None:
     """(H, 1): 1 on the chunk's executed steps (`logprob_actions=executed`); None = the whole chunk."""
     if ft.logprob_actions == "chunk":
         return None
     mask = torch.zeros(pcfg.horizon, 1)
-    mask[pcfg.executed_slice] = 1.0
+    mask[executed] = 1.0
     return mask.to(device)
 
 

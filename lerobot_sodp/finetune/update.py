@@ -43,7 +43,8 @@ class UpdateTally:
 def regulariser_loss(run: FinetuneRun, batch: PairBatch | None) -> Tensor | None:
     """The regulariser's loss on this minibatch, or None when it has nothing to act on (reg=none; an empty
     target buffer). bc and pretrain draw chunks of their own data; kl acts on the minibatch's pairs."""
-    ft, model, chain = run.ft, run.policy.model, run.chain
+    ft, chain = run.ft, run.chain
+    model = chain.model
     if ft.reg == "bc":
         if len(run.target) == 0:
             return None
@@ -55,7 +56,7 @@ def regulariser_loss(run: FinetuneRun, batch: PairBatch | None) -> Tensor | None
         step = batch.step.to(run.device)
         return obj.pair_kl_to_reference(
             model, chain.frozen, batch.obs, batch.x_t, chain.step_t[step], chain.step_t_prev[step],
-            autocast=chain.autocast(),
+            autocast=chain.autocast(), eta=chain.sampler.eta, min_std=chain.sampler.min_std,
         )  # fmt: skip
     if ft.reg == "pretrain":
         p_obs, p_actions = next(run.pretrain_batches)
@@ -196,7 +197,7 @@ def update(
             index = torch.randint(0, len(pairs), (min(ft.minibatch_size, len(pairs)),))
             batch = pairs.gather(index, run.device) if ft.reg == "kl" else None
             gradient_step(run, tally, batch, adv, None, ppo=False, reg=True)
-    run.policy.copy_weights_to_ema()
+    run.parts.sync_inference_weights()
     run.counters.skipped_updates += tally.skipped
     out = {k: float(np.mean(v)) for k, v in tally.values.items()}
     if "ratio_min" in tally.values:
