@@ -88,9 +88,9 @@ class NoiseSchedule:
         self, eps: Tensor, x_t: Tensor, t: int, t_prev: int, eta: float, min_std: float
     ) -> tuple[Tensor, float]:
         """Mean and std of pi(a^{t_prev} | a^t, s): the DDIM reverse step with stochasticity eta (Song et
-        al. 2021, eq. 12 for the mean, eq. 16 for sigma), its std floored at min_std. The one step that
-        sampling, the chain's log-probs and the KL regulariser share, as diffusers' schedulers keep one
-        `step()`."""
+        al. 2021, eq. 12 for the mean, eq. 16 for sigma), or the DDPM posterior (`posterior="ddpm"`), its
+        std floored at min_std. The one step that sampling, the chain's log-probs and the KL regulariser
+        share, as diffusers' schedulers keep one `step()`."""
         abar_t, abar_prev = self.abar(t), self.abar(t_prev)
         eps = eps.float()  # a bf16 denoiser's output: the step itself is computed in fp32
         x0 = (x_t - math.sqrt(1.0 - abar_t) * eps) / math.sqrt(abar_t)  # eq. 12, "predicted x_0"
@@ -98,38 +98,43 @@ class NoiseSchedule:
             x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
         variance = (1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)  # eq. 16 / eta^2
         sigma = eta * math.sqrt(max(variance, 0.0))
-        return self._mean(x0, eps, x_t, abar_t, abar_prev, sigma), max(sigma, min_std)
+        x0_coeff, other_coeff = self._mean_coefficients(abar_t, abar_prev, sigma)
+        other = x_t if self.posterior == "ddpm" else eps
+        return x0_coeff * x0 + other_coeff * other, max(sigma, min_std)
 
-    def _mean(self, x0: Tensor, eps: Tensor, x_t: Tensor, abar_t, abar_prev, sigma) -> Tensor:
-        """The step's mean from the (clipped) predicted x_0; the abars and sigma are numbers (one step) or
-        tensors broadcastable to x_t (a batch of pairs)."""
+    def _mean_coefficients(self, abar_t, abar_prev, sigma) -> tuple:
+        """The step's mean is x0_coeff * x_0 + other_coeff * (eps for DDIM, x_t for DDPM): numbers for one
+        step, float64 tensors for a batch of pairs (each rounded to fp32 once, as the numbers are)."""
         if self.posterior == "ddpm":  # Ho et al. 2020, eq. 7, as diffusers' DDPMScheduler.step
             beta = 1.0 - abar_t / abar_prev
             x0_coeff = abar_prev**0.5 * beta / (1.0 - abar_t)
-            x_t_coeff = (abar_t / abar_prev) ** 0.5 * (1.0 - abar_prev) / (1.0 - abar_t)
-            return x0_coeff * x0 + x_t_coeff * x_t
-        rest = 1.0 - abar_prev - sigma**2
+            return x0_coeff, (abar_t / abar_prev) ** 0.5 * (1.0 - abar_prev) / (1.0 - abar_t)
+        rest = 1.0 - abar_prev - sigma**2  # eq. 12, "direction to x_t"
         rest = rest.clamp(min=0.0) if isinstance(rest, Tensor) else max(rest, 0.0)
-        return abar_prev**0.5 * x0 + rest**0.5 * eps  # eq. 12, "direction to x_t"
+        return abar_prev**0.5, rest**0.5
 
     def pair_distribution(
         self, eps: Tensor, x_t: Tensor, t: Tensor, t_prev: Tensor, eta: float, min_std: float
     ) -> tuple[Tensor, Tensor]:
         """`step_distribution` for a batch of (state, step) pairs, each at its own (t, t_prev) (B,): the mean
         (B, H, A) and the std (B, 1, 1), so that one denoiser call evaluates many denoising steps at once.
-        The same formulas, in fp32 whatever the denoiser's precision."""
+        The same formulas, in fp32 whatever the denoiser's precision, their coefficients in float64 as the
+        one-step numbers are."""
         view = (-1, *([1] * (x_t.ndim - 1)))
-        table = self.alphas_cumprod.to(x_t.device)
+        table = self.alphas_cumprod.to(x_t.device, torch.float64)
         abar_t = table[t].view(view)
         clean = t_prev < 0  # the last step ends at a^0, where abar = 1
         abar_prev = torch.where(clean, 1.0, table[t_prev.clamp(min=0)]).view(view)
         eps = eps.float()
-        x0 = (x_t - (1.0 - abar_t).sqrt() * eps) / abar_t.sqrt()
+        x0 = (x_t - (1.0 - abar_t).sqrt().float() * eps) / abar_t.sqrt().float()
         if self.clip_sample:
             x0 = x0.clamp(-self.clip_sample_range, self.clip_sample_range)
         variance = ((1.0 - abar_prev) / (1.0 - abar_t) * (1.0 - abar_t / abar_prev)).clamp(min=0.0)
         sigma = eta * variance.sqrt()
-        return self._mean(x0, eps, x_t, abar_t, abar_prev, sigma), sigma.clamp(min=min_std)
+        x0_coeff, other_coeff = self._mean_coefficients(abar_t, abar_prev, sigma)
+        other = x_t if self.posterior == "ddpm" else eps
+        mean = x0_coeff.float() * x0 + other_coeff.float() * other
+        return mean, sigma.clamp(min=min_std).float()
 
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """a^k = sqrt(abar_k) a^0 + sqrt(1 - abar_k) eps, for a batch of timesteps t (B,)."""

@@ -19,7 +19,7 @@ from lerobot_sodp.constants import (
     METAWORLD_ACTION_DIM,
     METAWORLD_FPS,
     METAWORLD_MAX_EPISODE_STEPS,
-    METAWORLD_OBS_DIM,
+    OBS_ENV_STATE,
     OBS_STATE,
 )
 from lerobot_sodp.envs.base import FinetuneEnvConfig
@@ -98,13 +98,14 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
     # False: render() returns a black frame without rendering. lerobot-eval always records 10 episodes' videos
     # (10 renders per step, most of a CPU evaluation's time); runs that only need the success rate skip them.
     render_frames: bool = True
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(METAWORLD_ACTION_DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(METAWORLD_OBS_DIM,)),
-        }
+    # Observe `agent_pos` (hand xyz and gripper, 4-d) and `environment_state` (objects and goal, 35-d), which
+    # lerobot-eval maps to observation.state and observation.environment_state: the inputs a LeRobot
+    # DiffusionPolicy needs. False: `agent_pos` is the whole 39-d state, what SODP planners pre-train on.
+    split_state: bool = False
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
     )
-    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
 
     def __post_init__(self) -> None:
         if not 1 <= self.episode_length <= METAWORLD_MAX_EPISODE_STEPS:
@@ -112,6 +113,16 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
                 f"--env.episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}] (Meta-World's limit); "
                 f"got {self.episode_length}."
             )
+        from lerobot_sodp.envs.metaworld_state import observation_dims
+
+        types = {"agent_pos": FeatureType.STATE, "environment_state": FeatureType.ENV}
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(METAWORLD_ACTION_DIM,)),
+            **{
+                key: PolicyFeature(type=types[key], shape=(dim,))
+                for key, dim in observation_dims(self.split_state).items()
+            },
+        }
 
     @property
     def gym_kwargs(self) -> dict:
@@ -122,6 +133,7 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
             "render_size": self.render_size,
             "render_shadows": self.render_shadows,
             "render_frames": self.render_frames,
+            "split_state": self.split_state,
         }
 
     def task_names(self) -> list[str]:

@@ -1,6 +1,9 @@
 """State-based Meta-World v3 env in LeRobot's observation convention.
 
-Observation: {"agent_pos": (39,) float32}, which lerobot-eval maps to `observation.state`. Each reset draws
+Observation: {"agent_pos": (39,) float32}, which lerobot-eval maps to `observation.state`; with
+`split_state=True`, {"agent_pos": (4,) hand xyz and gripper, "environment_state": (35,) objects and goal}
+(`observation.state` and `observation.environment_state`, the inputs a LeRobot DiffusionPolicy needs: it
+requires an image or an environment state). Each reset draws
 one of the task's 50 Meta-World goal/object configurations (MT1 train tasks) from a generator seeded by
 `reset(seed=)`, so a seed fixes the episode.
 """
@@ -23,6 +26,17 @@ from lerobot_sodp.constants import (
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+# The hand's xyz and the gripper opening lead Meta-World's state; objects, their previous frame and the goal
+# follow.
+METAWORLD_AGENT_DIM = 4
+
+
+def observation_dims(split_state: bool) -> dict[str, int]:
+    """The env's observation keys and their widths."""
+    if not split_state:
+        return {"agent_pos": METAWORLD_OBS_DIM}
+    return {"agent_pos": METAWORLD_AGENT_DIM, "environment_state": METAWORLD_OBS_DIM - METAWORLD_AGENT_DIM}
+
 
 class MetaworldStateEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": METAWORLD_FPS}
@@ -37,6 +51,7 @@ class MetaworldStateEnv(gym.Env):
         render_mode: str = "rgb_array",
         render_shadows: bool = False,
         render_frames: bool = True,
+        split_state: bool = False,
     ):
         super().__init__()
         if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
@@ -51,9 +66,13 @@ class MetaworldStateEnv(gym.Env):
         self.render_shadows = render_shadows
         self.render_frames = render_frames
         self.terminate_on_success = terminate_on_success
+        self.split_state = split_state
         self._max_episode_steps = episode_length
         self.observation_space = spaces.Dict(
-            {"agent_pos": spaces.Box(-np.inf, np.inf, shape=(METAWORLD_OBS_DIM,), dtype=np.float32)}
+            {
+                key: spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+                for key, dim in observation_dims(split_state).items()
+            }
         )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(METAWORLD_ACTION_DIM,), dtype=np.float32)
         self._env = None  # built on first reset, inside the (possibly forked) worker process
@@ -101,7 +120,7 @@ class MetaworldStateEnv(gym.Env):
         raw_obs, _ = self._env.reset(seed=seed)
         self._steps = 0
         self._last_obs = np.asarray(raw_obs, dtype=np.float32)
-        return {"agent_pos": self._last_obs.copy()}, {
+        return self._observation(), {
             "is_success": False,
             "task": self.task,
             "task_index": task_index,
@@ -121,7 +140,15 @@ class MetaworldStateEnv(gym.Env):
         terminated = success and self.terminate_on_success
         truncated = self._steps >= self._max_episode_steps
         out_info = {"is_success": success, "task": self.task}
-        return {"agent_pos": self._last_obs.copy()}, float(reward), terminated, truncated, out_info
+        return self._observation(), float(reward), terminated, truncated, out_info
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        if not self.split_state:
+            return {"agent_pos": self._last_obs.copy()}
+        return {
+            "agent_pos": self._last_obs[:METAWORLD_AGENT_DIM].copy(),
+            "environment_state": self._last_obs[METAWORLD_AGENT_DIM:].copy(),
+        }
 
     def render(self) -> np.ndarray:
         if not self.render_frames:

@@ -4,6 +4,8 @@ Reward = minus the distance of the action to a hidden target; a step succeeds wh
 `success_distance`. Observations are Gaussian noise (`agent_pos`), so only the action matters. `crash_at_step`
 makes a worker process die once (guarded by `crash_marker`), to test that crashed workers are restarted.
 Several tasks (`--env.task=toy@0.5,toy@-0.5`) differ in their target: `<label>@<target>` sets it.
+`env_state_dim > 0` adds an `environment_state` observation of noise too (a LeRobot DiffusionPolicy needs
+one); `create_envs` makes lerobot-eval's envs where the config is registered (the tests import this module).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from gymnasium import spaces
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_sodp.constants import ACTION, OBS_STATE
+from lerobot_sodp.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_sodp.envs.base import FinetuneEnvConfig
 
 
@@ -35,9 +37,11 @@ class ToyTargetEnv(gym.Env):
         terminate_on_success: bool = True,
         crash_at_step: int | None = None,
         crash_marker: str | None = None,
+        env_state_dim: int = 0,
     ):
+        dims = {"agent_pos": obs_dim, **({"environment_state": env_state_dim} if env_state_dim else {})}
         self.observation_space = spaces.Dict(
-            {"agent_pos": spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)}
+            {k: spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32) for k, d in dims.items()}
         )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
         self.target = np.full(action_dim, target, dtype=np.float32)
@@ -50,7 +54,8 @@ class ToyTargetEnv(gym.Env):
 
     def _obs(self) -> dict:
         return {
-            "agent_pos": self._rng.normal(size=self.observation_space["agent_pos"].shape).astype(np.float32)
+            k: self._rng.normal(size=space.shape).astype(np.float32)
+            for k, space in self.observation_space.spaces.items()
         }
 
     def state_vector(self) -> np.ndarray:
@@ -106,14 +111,21 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
     crash_at_step: int | None = None
     # File created by the first crash, so that the restarted worker does not crash again.
     crash_marker: str | None = None
+    # Width of an `environment_state` observation (noise, like agent_pos); 0 = none.
+    env_state_dim: int = 0
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
+    )
 
     def __post_init__(self) -> None:
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(self.obs_dim,)),
         }
+        if self.env_state_dim:
+            shape = (self.env_state_dim,)
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=shape)
 
     @property
     def gym_kwargs(self) -> dict:
@@ -126,6 +138,7 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
             "terminate_on_success": self.terminate_on_success,
             "crash_at_step": self.crash_at_step,
             "crash_marker": self.crash_marker,
+            "env_state_dim": self.env_state_dim,
         }
 
     def task_names(self) -> list[str]:
@@ -147,3 +160,11 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
         if task is not None and "@" in task:
             kwargs["target"] = float(task.split("@", 1)[1])
         return ToyTargetEnv(**kwargs)
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{task_name: {0: VectorEnv}}, as lerobot-eval expects."""
+        from lerobot_sodp.envs.vector import make_eval_envs
+
+        return make_eval_envs(self, n_envs, use_async_envs)
