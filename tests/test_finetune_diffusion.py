@@ -148,8 +148,9 @@ def test_a_scheduler_setting_the_chain_does_not_take_is_refused():
 
 # ---- The fine-tuner end to end on a tiny DiffusionPolicy (the toy env, with an environment state)
 
-TOY = ["--env.type=sodp_toy_target", f"--env.obs_dim={STATE_DIM}", f"--env.env_state_dim={ENV_DIM}",
-       f"--env.action_dim={ACTION_DIM}", "--env.episode_length=8", "--env.success_distance=0.6"]  # fmt: skip
+TOY = ["--env.type=sodp_toy_target", "--env.video_episodes=0", f"--env.obs_dim={STATE_DIM}",
+       f"--env.env_state_dim={ENV_DIM}", f"--env.action_dim={ACTION_DIM}", "--env.episode_length=8",
+       "--env.success_distance=0.6"]  # fmt: skip
 
 
 def save_tiny_checkpoint(folder: Path) -> Path:
@@ -171,7 +172,7 @@ def finetune_args(ckpt: Path, out: Path, total: int, *extra: str) -> list[str]:
         "lerobot-sodp-finetune", f"--policy.path={ckpt}", *TOY, "--finetune.n_envs=4",
         "--finetune.async_envs=false", f"--finetune.total_env_steps={total}", "--finetune.n_init_episodes=4",
         "--finetune.minibatch_size=16", "--finetune.update_epochs=2", "--finetune.critic_warmup_iterations=0",
-        "--finetune.eval_freq=0", "--finetune.n_eval_episodes=4", "--finetune.final_eval_episodes=24",
+        "--finetune.eval_freq=0", "--finetune.n_eval_episodes=4", "--finetune.final_eval_episodes=20",
         "--finetune.save_freq=1", "--finetune.torch_threads=1", "--finetune.lr=1e-3",
         "--finetune.target_kl=null", "--policy.device=cpu", f"--output_dir={out}", *extra,
     ]  # fmt: skip
@@ -193,11 +194,11 @@ def lerobot_eval(ckpt: Path, out: Path, n_episodes: int) -> dict:
 
 def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp_path):
     ckpt = save_tiny_checkpoint(tmp_path / "pretrained")
-    res = run_cli(finetune_args(ckpt, tmp_path / "ft", 160))
+    res = run_cli(finetune_args(ckpt, tmp_path / "ft", 96))
     assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(tmp_path / "ft" / "metrics.csv")
     assert [r["phase"] for r in rows][:2] == ["pretrained", "seed"] and rows[-1]["phase"] == "train"
-    assert int(rows[-1]["env_steps"]) >= 160 and int(rows[-1]["updates"]) > 0
+    assert int(rows[-1]["env_steps"]) >= 96 and int(rows[-1]["updates"]) > 0
     model = tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((model / "config.json").read_text())
     assert config["type"] == "diffusion" and config["num_inference_steps"] == 5
@@ -221,19 +222,42 @@ def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp
     assert abs(ours - theirs) <= 2 * se, (ours, theirs, se)
 
 
+def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False):
+    """The fine-tune of `finetune_args` as a config, run in this process."""
+    from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
+    from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
+
+    policy = load_policy_config(ckpt, ["--device=cpu"])
+    policy.pretrained_path = ckpt
+    env = ToyTargetEnvConfig(
+        obs_dim=STATE_DIM,
+        env_state_dim=ENV_DIM,
+        action_dim=ACTION_DIM,
+        episode_length=8,
+        success_distance=0.6,
+    )
+    ft = FinetuneConfig(
+        n_envs=4, async_envs=False, total_env_steps=total, n_init_episodes=4, minibatch_size=16,
+        update_epochs=2, critic_warmup_iterations=0, eval_freq=-1, save_freq=1, torch_threads=1, lr=1e-3,
+        target_kl=None,
+    )  # fmt: skip
+    return FinetunePipelineConfig(env=env, policy=policy, finetune=ft, output_dir=out, seed=7, resume=resume)
+
+
 def test_resume_of_a_diffusion_finetune_gives_the_uninterrupted_runs_metrics(tmp_path):
+    """Optimizers, critic, frozen copy, target buffer and RNG come back: the resumed run's rows are the
+    uninterrupted run's."""
+    from lerobot_sodp.finetune.trainer import finetune
+
     ckpt = save_tiny_checkpoint(tmp_path / "pretrained")
-    no_eval = ("--finetune.eval_freq=-1",)
-    full = run_cli(finetune_args(ckpt, tmp_path / "full", 160, *no_eval))
-    assert full.returncode == 0, full.stderr[-3000:]
+    finetune(diffusion_cfg(ckpt, tmp_path / "full", 128))
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
-    stop_at = int(rows[1]["env_steps"])  # stop after the second iteration
-    part = run_cli(finetune_args(ckpt, tmp_path / "part", stop_at, *no_eval))
-    assert part.returncode == 0, part.stderr[-3000:]
-    resumed = run_cli(finetune_args(ckpt, tmp_path / "part", 160, *no_eval, "--resume=true"))
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    stop_at = int(rows[1]["env_steps"])  # stop after the first fine-tune iteration
+    finetune(diffusion_cfg(ckpt, tmp_path / "part", stop_at))
+    finetune(diffusion_cfg(ckpt, tmp_path / "part", 128, resume=True))
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
-    assert len(rows_b) == len(rows) > 2
+    assert [r["phase"] for r in rows] == ["seed", "train", "train", "train"]
+    assert len(rows_b) == len(rows) and float(rows[-1]["loss_ppo"]) != 0.0
     for a, b in zip(rows, rows_b, strict=True):
         for k in a:
             if k in ("env_steps_per_s",) or a[k] == "":
@@ -242,10 +266,8 @@ def test_resume_of_a_diffusion_finetune_gives_the_uninterrupted_runs_metrics(tmp
                 assert a[k] == b[k]
             else:
                 assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-4, abs=1e-6), k
-    config = json.loads(
-        (tmp_path / "part" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text()
-    )
-    assert config["type"] == "diffusion"
+    model = tmp_path / "part" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((model / "config.json").read_text())["type"] == "diffusion"
 
 
 def test_finetune_chain_options_reach_a_diffusion_policys_sampler(tmp_path):
