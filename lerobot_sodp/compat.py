@@ -73,9 +73,15 @@ def check_planner_fits_env(
         )
 
 
-def check_planner_fits_dataset(policy_cfg, dataset_features: Mapping[str, Mapping], dataset: str) -> None:
-    """ValueError naming both sides when a dataset's features differ from what the planner consumes."""
-    wanted = planner_features(policy_cfg)
+def check_planner_fits_dataset(
+    policy_cfg,
+    dataset_features: Mapping[str, Mapping],
+    dataset: str,
+    wanted: Mapping[str, PolicyFeature] | None = None,
+) -> None:
+    """ValueError naming both sides when a dataset's features differ from what the planner consumes.
+    `wanted`: as `check_planner_fits_env`'s."""
+    wanted = planner_features(policy_cfg) if wanted is None else wanted
     given = {k: ft for k, ft in dataset_features.items() if ft.get("dtype") not in ("image", "video")}
     problems = feature_mismatches(wanted, given)
     if problems:

@@ -380,8 +380,9 @@ class FinetunePipelineConfig:
             require_local_dataset(spec.root, spec.repo_id, "--finetune.pretrain_dataset.root")
             meta = LeRobotDatasetMetadata(spec.repo_id, root=spec.root)
             check_planner_fits_dataset(
-                self.policy, meta.features, f"--finetune.pretrain_dataset.root={spec.root}"
-            )
+                self.policy, meta.features, f"--finetune.pretrain_dataset.root={spec.root}",
+                wanted=kind.features(self.policy),
+            )  # fmt: skip
         if self.push_to_hub and not self.repo_id:
             raise ValueError("--push_to_hub=true needs --repo_id=<user>/<model>.")
         warning = partial_chain_bc_warning(self.finetune, steps)
