@@ -222,7 +222,7 @@ def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp
     assert abs(ours - theirs) <= 2 * se, (ours, theirs, se)
 
 
-def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False):
+def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False, **overrides):
     """The fine-tune of `finetune_args` as a config, run in this process."""
     from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
@@ -239,7 +239,7 @@ def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False):
     ft = FinetuneConfig(
         n_envs=4, async_envs=False, total_env_steps=total, n_init_episodes=4, minibatch_size=16,
         update_epochs=2, critic_warmup_iterations=0, eval_freq=-1, save_freq=1, torch_threads=1, lr=1e-3,
-        target_kl=None,
+        target_kl=None, **overrides,
     )  # fmt: skip
     return FinetunePipelineConfig(env=env, policy=policy, finetune=ft, output_dir=out, seed=7, resume=resume)
 
@@ -282,6 +282,15 @@ def test_finetune_chain_options_reach_a_diffusion_policys_sampler(tmp_path):
     kind = policy_kind(policy_cfg)
     assert kind.chain_settings(policy_cfg, FinetuneConfig()) == (1.0, 0.1)
     assert kind.chain_settings(policy_cfg, FinetuneConfig(chain_eta=0.5, chain_min_std=0.2)) == (0.5, 0.2)
+    from lerobot_sodp.finetune.run import build_run
+
+    run = build_run(diffusion_cfg(ckpt, tmp_path / "run", 32, chain_eta=0.5, chain_min_std=0.2))
+    try:
+        assert (run.chain.sampler.eta, run.chain.sampler.min_std) == (0.5, 0.2)
+        assert run.chain.sampler.executed == slice(N_OBS - 1, N_OBS - 1 + N_ACTION)
+        assert run.parts.observation_keys == [OBS_STATE, OBS_ENV_STATE] == run.critic_keys
+    finally:
+        run.close()
 
     from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
 
