@@ -5,7 +5,7 @@ lerobot-eval scores as the fine-tuner does. Tiny policies built here, CPU, the t
 from __future__ import annotations
 
 import json
-import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,20 +14,27 @@ import pytest
 import torch
 from helpers import run_cli
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.factory import make_env_pre_post_processors
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.scripts.lerobot_eval import eval_policy
+from lerobot.utils.random_utils import set_seed
 from safetensors.torch import load_file
 
+from eval.eval_noise import in_loop_noise
 from lerobot_sodp import diffusion
 from lerobot_sodp.config_loading import load_policy_config
-from lerobot_sodp.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot_sodp.constants import ACTION, NEXT_REWARD, OBS_ENV_STATE, OBS_STATE
+from lerobot_sodp.envs.vector import make_eval_envs
 from lerobot_sodp.finetune.chain import ChainSampler, FineTunedChain
+from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
 from lerobot_sodp.finetune.lerobot_diffusion import DiffusionDenoiser
 from lerobot_sodp.finetune.metrics import read_metrics
 
 STATE_DIM, ENV_DIM, ACTION_DIM = 3, 2, 2
 N_OBS, HORIZON, N_ACTION, STEPS = 2, 8, 4, 5
+FT_SEED, EVAL_CLI_SEED = 11, 3
 SCHEDULERS = [("DDIM", "epsilon"), ("DDIM", "sample"), ("DDPM", "epsilon"), ("DDPM", "sample")]
 
 
@@ -186,15 +193,19 @@ def lerobot_eval(ckpt: Path, out: Path, n_episodes: int) -> dict:
     )
     args = [f"--policy.path={ckpt}", *TOY, f"--eval.n_episodes={n_episodes}", "--eval.batch_size=4",
             "--eval.use_async_envs=false",
-            "--policy.device=cpu", "--seed=3", f"--output_dir={out}"]  # fmt: skip
-    res = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=600)
+            "--policy.device=cpu", f"--seed={EVAL_CLI_SEED}", f"--output_dir={out}"]  # fmt: skip
+    # one torch thread, as the in-process loops it is compared with
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=600, env=env
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return json.loads((out / "eval_info.json").read_text())
 
 
 def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp_path):
     ckpt = save_tiny_checkpoint(tmp_path / "pretrained")
-    res = run_cli(finetune_args(ckpt, tmp_path / "ft", 96))
+    res = run_cli(finetune_args(ckpt, tmp_path / "ft", 96, f"--seed={FT_SEED}"))
     assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(tmp_path / "ft" / "metrics.csv")
     assert [r["phase"] for r in rows][:2] == ["pretrained", "seed"] and rows[-1]["phase"] == "train"
@@ -211,15 +222,55 @@ def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp
     after = tuned.state_dict()
     assert before.keys() <= after.keys()
     assert max((after[k] - before[k]).abs().max().item() for k in before) > 0
-    # stock lerobot-eval scores it as the fine-tuner's own final evaluation did, within 2 standard errors
-    ours = float(rows[-1]["eval_success_rate"])
-    n = int(rows[-1]["eval_episodes"])
-    info = lerobot_eval(model, tmp_path / "eval", n)
-    theirs = info["overall"]["pc_success"] / 100.0
-    assert info["overall"]["n_episodes"] == n
-    se = math.sqrt(ours * (1 - ours) / n + theirs * (1 - theirs) / n)
+    # LeRobot's eval_policy on the checkpoint as LeRobot loads it, fed the in-loop evaluation's env seeds and
+    # initial noise, scores every episode as the fine-tuner's final evaluation did (one torch thread in
+    # every loop here, as the fine-tuner's --finetune.torch_threads=1)
+    torch.set_num_threads(1)
+    ours, n = float(rows[-1]["eval_success_rate"]), int(rows[-1]["eval_episodes"])
+    seed = FT_SEED + EVAL_SEED_OFFSET
+    pre, post = make_pre_post_processors(tuned.config, pretrained_path=model)
+    with in_loop_noise(tuned, 4, range(seed, seed + n, 4)):
+        info = library_eval(tuned.eval(), pre, post, n, seed, return_episode_data=True)
+    assert [e["seed"] for e in info["per_episode"]] == list(range(seed, seed + n))
     assert 0.0 < ours < 1.0, f"a success rate of {ours} cannot show agreement: tune --env.success_distance"
-    assert abs(ours - theirs) <= 2 * se, (ours, theirs, se)
+    assert sum(e["success"] for e in info["per_episode"]) == round(ours * n)
+    # returns are continuous (negative distances): equal means the same actions in every episode. LeRobot's
+    # episode data holds each episode's frames through its done step, then a copy of the last one.
+    frames = info["episodes"]
+    returns = [frames[NEXT_REWARD][frames["episode_index"] == i][:-1].sum().item() for i in range(n)]
+    assert float(rows[-1]["eval_return"]) == pytest.approx(sum(returns) / n, rel=1e-5)
+    # stock lerobot-eval gives exactly what LeRobot's eval_policy gives in-process with its seed and settings
+    cli = lerobot_eval(model, tmp_path / "eval", n)
+    set_seed(EVAL_CLI_SEED)  # lerobot-eval's order: seed, then load the policy (its init draws from the RNG)
+    policy = DiffusionPolicy.from_pretrained(model).eval()
+    episodes = library_eval(policy, pre, post, n, EVAL_CLI_SEED)["per_episode"]
+    assert cli["overall"]["n_episodes"] == n == len(episodes)
+    theirs = cli["overall"]["pc_success"] / 100.0
+    assert theirs == sum(e["success"] for e in episodes) / n
+    assert cli["overall"]["avg_sum_reward"] == pytest.approx(
+        sum(e["sum_reward"] for e in episodes) / n, rel=1e-6
+    )
+    assert 0.0 < theirs < 1.0, f"a success rate of {theirs} cannot show agreement"
+
+
+def library_eval(policy, pre, post, n_episodes: int, seed: int, return_episode_data: bool = False) -> dict:
+    """LeRobot's eval_policy in this process, on the env and batch settings `lerobot_eval` gives the CLI."""
+    from lerobot_sodp.envs.toy_target import ToyTargetEnvConfig
+
+    env_cfg = ToyTargetEnvConfig(
+        obs_dim=STATE_DIM, env_state_dim=ENV_DIM, action_dim=ACTION_DIM, episode_length=8,
+        success_distance=0.6, video_episodes=0,
+    )  # fmt: skip
+    env = make_eval_envs(env_cfg, 4, use_async=False)[env_cfg.task_names()[0]][0]
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    try:
+        with torch.no_grad():
+            return eval_policy(
+                env, policy, env_pre, env_post, pre, post, n_episodes, start_seed=seed,
+                return_episode_data=return_episode_data,
+            )  # fmt: skip
+    finally:
+        env.close()
 
 
 def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False, **overrides):

@@ -17,6 +17,9 @@ from lerobot_sodp.finetune.tasks import assign_tasks
 if TYPE_CHECKING:
     from lerobot_sodp.finetune.run import FinetuneRun
 
+# The evaluations' env seeds start this far above the run's --seed.
+EVAL_SEED_OFFSET = 1_000_000
+
 
 @torch.no_grad()
 def evaluate_policy(
@@ -87,7 +90,7 @@ def evaluate(run: FinetuneRun, final: bool = False) -> dict[str, float]:
         run.adapter,
         run.postprocessor,
         episodes,
-        seed=run.cfg.seed + 1_000_000,
+        seed=run.cfg.seed + EVAL_SEED_OFFSET,
         timeout=ft.env_timeout_s,
         env_tasks=run.eval_env_tasks,
     )
