@@ -195,6 +195,7 @@ def test_help_opens_with_the_flags_a_run_needs(script, first_flags):
 def test_finetune_help_texts_keep_their_words_without_section_markers():
     res = run_cli(["lerobot-sodp-finetune", "--help"], timeout=120)
     flat = " ".join(res.stdout.split())
+    assert "RL fine-tuning of a pre-trained sodp or diffusion policy" in flat  # every type it fine-tunes
     assert "--finetune.n_envs int Parallel training envs per process" in flat
     assert "--finetune.reg str `bc`: L_pre on the target buffer" in flat
 

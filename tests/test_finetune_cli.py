@@ -167,8 +167,13 @@ def test_hub_pull_from_offline_cache_and_push_folder_completeness(pretrained, tm
         resolve_policy_path("someone/not-cached")
 
     card = hub.model_card(
-        "me/sodp-ft", "someone/sodp-pretrained", "metaworld_state", "reach-v3", {"success_rate": 0.5}
+        "me/sodp-ft", "someone/sodp-pretrained", "metaworld_state", "reach-v3", {"success_rate": 0.5}, "sodp"
     )
+    assert "A LeRobot `sodp` policy fine-tuned" in card and "- sodp\n" in card
+    # the card names the type fine-tuned
+    other = hub.model_card("me/dp-ft", None, "sodp_toy_target", "reach", None, "diffusion")
+    assert "A LeRobot `diffusion` policy fine-tuned" in other
+    assert "`sodp`" not in other and "- sodp\n" not in other and "- diffusion\n" in other
     staged = hub.stage_push_folder(pretrained, tmp_path / "push", card)
     names = {p.name for p in staged.iterdir()}
     assert set(hub.REQUIRED_FILES) <= names and "README.md" in names

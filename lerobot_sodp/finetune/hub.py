@@ -11,14 +11,19 @@ ALLOW_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]
 REQUIRED_FILES = ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json")
 
 
-def model_card(repo_id: str, base_model: str | None, env_type: str, task: str, metrics: dict | None) -> str:
+def model_card(
+    repo_id: str, base_model: str | None, env_type: str, task: str, metrics: dict | None, policy_type: str
+) -> str:
+    """The card of a fine-tuned `policy_type` checkpoint (its config.json `type`: sodp, diffusion)."""
     from huggingface_hub import ModelCard, ModelCardData
 
     data = ModelCardData(
         library_name="lerobot",
         license="apache-2.0",
         pipeline_tag="robotics",
-        tags=["lerobot", "sodp", "diffusion-policy", "reinforcement-learning", "robotics"],
+        tags=list(
+            dict.fromkeys(["lerobot", policy_type, "diffusion-policy", "reinforcement-learning", "robotics"])
+        ),
         base_model=base_model if base_model and "/" in base_model and not Path(base_model).exists() else None,
     )
     lines = [
@@ -27,9 +32,9 @@ def model_card(repo_id: str, base_model: str | None, env_type: str, task: str, m
         "---",
         f"# {repo_id}",
         "",
-        f"SODP diffusion planner fine-tuned on `{env_type}` task `{task}` with "
-        "`lerobot-sodp-finetune` (PPO over",
-        "the denoising chain with BC regularisation on the agent's own successful chunks).",
+        f"A LeRobot `{policy_type}` policy fine-tuned on `{env_type}` task `{task}` with "
+        "`lerobot-sodp-finetune` (SODP's PPO",
+        "over the denoising chain with BC regularisation on the agent's own successful chunks).",
         "",
         f"Base model: `{base_model}`." if base_model else "",
         "",
@@ -68,7 +73,7 @@ def push_folder(folder: Path, repo_id: str, private: bool = False) -> str:
         repo_id=repo_id,
         repo_type="model",
         folder_path=str(folder),
-        commit_message="Upload fine-tuned SODP policy, processors, config and model card",
+        commit_message="Upload fine-tuned policy, processors, config and model card",
         allow_patterns=ALLOW_PATTERNS,
         ignore_patterns=["*.tmp", "*.log"],
     )

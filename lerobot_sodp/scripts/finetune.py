@@ -1,4 +1,5 @@
-"""`lerobot-sodp-finetune`: RL fine-tuning of a pre-trained SODP planner (docs/method.md §3), on one task or
+"""`lerobot-sodp-finetune`: RL fine-tuning of a pre-trained SODP planner or LeRobot DiffusionPolicy
+(docs/method.md §3), on one task or
 on several at once (one planner, one checkpoint; `--env.task=a,b,...` or `mt10`, n_envs >= the task count).
 
     lerobot-sodp-finetune --policy.path=outputs/pretrain/checkpoints/last/pretrained_model \
@@ -41,10 +42,10 @@ PROG = "lerobot-sodp-finetune"
 HELP = """\
 usage: lerobot-sodp-finetune --policy.path=CHECKPOINT --env.type=ENV --env.task=TASK --output_dir=DIR [flags]
 
-RL fine-tuning of a pre-trained SODP planner (PPO over the denoising chain + a BC regulariser).
+RL fine-tuning of a pre-trained {policy_types} policy (PPO over the denoising chain + a BC regulariser).
 
 The flags a run needs:
-  --policy.path=DIR|HUB_ID         the pre-trained planner: a checkpoint's pretrained_model folder or a Hub id
+  --policy.path=DIR|HUB_ID         the pre-trained policy: a checkpoint's pretrained_model folder or a Hub id
   --env.type=metaworld_state|adroit  the env to fine-tune in
   --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list or mt10;
                                    adroit: door | hammer | pen
@@ -73,6 +74,7 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
         env_type=cfg.env.type,
         task=cfg.env.task_names()[0],
         metrics=rows[-1] if rows else None,
+        policy_type=cfg.policy.type,
     )
     with tempfile.TemporaryDirectory() as tmp:
         folder = hub.stage_push_folder(pretrained_dir(checkpoint_dir), Path(tmp) / "push", card)
@@ -148,9 +150,12 @@ def main() -> None:
     if help_requested(sys.argv):
         register_third_party_plugins()
         from lerobot_sodp.finetune import config as finetune_config
+        from lerobot_sodp.finetune.policies import KINDS
 
         defaults = FinetuneConfig()
-        header = HELP.format(total_env_steps=defaults.total_env_steps, n_envs=defaults.n_envs)
+        header = HELP.format(
+            total_env_steps=defaults.total_env_steps, n_envs=defaults.n_envs, policy_types=" or ".join(KINDS)
+        )
         print_help(header, _parse, section_titles(Path(finetune_config.__file__)))
     if not interactive():
         # The fine-tune bar redraws with carriage returns; in a log its per-iteration lines are the progress
