@@ -73,9 +73,11 @@ class WandbSink:
         """Film one deterministic episode of the first task and send it; returns the mp4."""
         from lerobot.utils.io_utils import write_video
 
+        from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
+
         self.videos_dir.mkdir(parents=True, exist_ok=True)
         path = self.videos_dir / f"eval_{step:09d}.mp4"
-        frames = film_episode(run, run.tasks[0], seed=run.cfg.seed + 1_000_000)
+        frames = film_episode(run, run.tasks[0], seed=run.cfg.seed + EVAL_SEED_OFFSET)
         write_video(path, frames, fps=run.env_cfg.fps)
         self.logger.log_video(str(path), step, mode="eval")
         return path
