@@ -243,13 +243,14 @@ def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp
     cli = lerobot_eval(model, tmp_path / "eval", n)
     set_seed(EVAL_CLI_SEED)  # lerobot-eval's order: seed, then load the policy (its init draws from the RNG)
     policy = DiffusionPolicy.from_pretrained(model).eval()
-    episodes = library_eval(policy, pre, post, n, EVAL_CLI_SEED)["per_episode"]
-    assert cli["overall"]["n_episodes"] == n == len(episodes)
+    library = library_eval(policy, pre, post, n, EVAL_CLI_SEED)
+    assert cli["overall"]["n_episodes"] == n == len(library["per_episode"])
+    assert cli["overall"]["pc_success"] == library["aggregated"]["pc_success"]
+    # episode by episode: the same successes and the same (continuous) returns
+    (task,) = cli["per_task"]
+    assert task["metrics"]["successes"] == [e["success"] for e in library["per_episode"]]
+    assert task["metrics"]["sum_rewards"] == [e["sum_reward"] for e in library["per_episode"]]
     theirs = cli["overall"]["pc_success"] / 100.0
-    assert theirs == sum(e["success"] for e in episodes) / n
-    assert cli["overall"]["avg_sum_reward"] == pytest.approx(
-        sum(e["sum_reward"] for e in episodes) / n, rel=1e-6
-    )
     assert 0.0 < theirs < 1.0, f"a success rate of {theirs} cannot show agreement"
 
 
