@@ -58,9 +58,10 @@ demo: $(STAMP) sysdeps
 	$(PY) -m lerobot_sodp.scripts.demo
 
 # One worker per core, at most 4: most tests spend their time starting LeRobot subprocesses on one core.
+# `--durations` names the slowest tests, what to look at when the suite nears its 15-minute bar.
 # `loadgroup` keeps the files that share an expensive module fixture (a lerobot-train run) on one worker.
 test: $(STAMP) sysdeps
-	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q -n auto --maxprocesses=4 --dist loadgroup
+	HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 $(PY) -m pytest -q -n auto --maxprocesses=4 --dist loadgroup --durations=15
 
 # Every command of the README, verbatim and in order, at tiny budgets (a slow test: several minutes).
 test-readme: $(STAMP) sysdeps
