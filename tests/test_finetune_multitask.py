@@ -161,13 +161,15 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
         save_freq=1,
         env_kwargs={"task": TWO_TOY_TASKS, "success_distance": 1.2},
     )
-    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=96, **common))
+    # two seeding iterations, then three of fine-tuning: the resumed run has two of its own after the first
+    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=160, **common))
     try:
         train(full)
     finally:
         full.close()
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
     stop_at = int([r for r in rows if r["phase"] == "train"][0]["env_steps"])
+    assert [r["phase"] for r in rows].count("train") == 3 and int(rows[-1]["env_steps"]) > stop_at
     part = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
     try:
         train(part)
@@ -175,7 +177,7 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
         stds = {t: s.std for t, s in part.return_scaler.scalers.items()}
     finally:
         part.close()
-    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=96, resume=True, **common))
+    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=160, resume=True, **common))
     try:
         assert resumed.target.sizes() == sizes
         assert {t: s.std for t, s in resumed.return_scaler.scalers.items()} == stds
