@@ -65,6 +65,7 @@ def dataset_summary(root: Path, repo_id: str) -> str:
     """One line read back from the written dataset: episodes, frames, successful episodes, tasks, where."""
     import json
 
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     from lerobot_sodp.constants import NEXT_SUCCESS
@@ -73,7 +74,11 @@ def dataset_summary(root: Path, repo_id: str) -> str:
     episodes, frames = info["total_episodes"], info["total_frames"]
     successes = "no success column"
     if NEXT_SUCCESS in info["features"]:
-        table = pq.read_table(Path(root) / "data", columns=["episode_index", NEXT_SUCCESS])
+        # File by file, single-threaded: a scan of the folder (`pq.read_table(dir)`) leaves Arrow's
+        # background scanner threads alive, which can abort the process at interpreter exit.
+        files = sorted((Path(root) / "data").rglob("*.parquet"))
+        columns = ["episode_index", NEXT_SUCCESS]
+        table = pa.concat_tables(pq.ParquetFile(f).read(columns=columns, use_threads=False) for f in files)
         flags = [f[0] if isinstance(f, list) else f for f in table[NEXT_SUCCESS].to_pylist()]  # shape (1,)
         succeeded = {e for e, f in zip(table["episode_index"].to_pylist(), flags) if f}
         successes = f"{len(succeeded)} successful"
