@@ -1,12 +1,15 @@
 """Does a cheaper SAC update ratio learn as well as one update per env step? The check that picks the
 collector's default (`--sac.train_freq`).
 
-    python -m eval.sac_learning_check --output_dir=outputs/sac_learning_check          # runs, then the table
-    python -m eval.sac_learning_check --output_dir=outputs/sac_learning_check --report # the table only
+    python -m eval.sac_learning_check --output_dir=outputs/sac_check --commit   # runs, then the table
+    python -m eval.sac_learning_check --report                                  # the table only
 
 Every (setting, task, seed) is one `lerobot-sodp-collect --behavior=sac` run with a deterministic learning
 curve (`--sac.eval_every`), checkpointed and resumed with `--resume=true`, so a killed check reruns with the
-same command and loses at most one checkpoint interval; finished runs are skipped. The table gives each
+same command and loses at most one checkpoint interval. A finished run's compact results (its curve and run
+record, a few kB) are copied to `--results_dir`, inside the repository, and with `--commit` committed at
+once, so a fresh clone skips every finished run: the buffers and checkpoints stay in `--output_dir`. The
+table reads `--results_dir` and gives each
 setting's success at each curve step, pooled over seeds (episodes = seeds x eval episodes), and its verdict
 against UTD 1 of the same backend: "below" only when it is lower by more than 2 standard errors of the
 difference of the two pooled success rates.
@@ -17,11 +20,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+from eval.reproduce_lib.ledger import commit_path
+
 BIN = Path(sys.executable).parent
+RESULTS = Path(__file__).resolve().parent / "results" / "sac_learning_check"
 TASKS = ("reach-v3", "drawer-close-v3", "window-open-v3")
 TRAIN_FREQS = (1, 2, 4)  # gradient_steps 1: UTD 1, 1/2, 1/4
 
@@ -49,6 +56,26 @@ def command(args, train_freq: int, task: str, seed: int) -> list[str]:
     ]
 
 
+def compact_files(task: str) -> tuple[str, str]:
+    return f"{task}_curve.json", f"{task}_sac.json"
+
+
+def keep(args, train_freq: int, task: str, seed: int) -> Path:
+    """Copy a finished run's compact results into the results folder (written to a temporary folder and moved
+    into place, so a half-copied run never counts as finished)."""
+    source = run_dir(args.output_dir, args.backend, train_freq, task, seed)
+    target = run_dir(args.results_dir, args.backend, train_freq, task, seed)
+    tmp = target.with_name(target.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in compact_files(task):
+        shutil.copy2(source / name, tmp / name)
+    tmp.replace(target)
+    if args.commit:
+        commit_path(target, f"SAC learning check: {args.backend} train_freq {train_freq}, {task} seed {seed}")
+    return target
+
+
 def curve(out: Path, backend: str, train_freq: int, task: str, seed: int) -> dict[int, float] | None:
     path = run_dir(out, backend, train_freq, task, seed) / f"{task}_curve.json"
     if not path.exists():
@@ -73,7 +100,7 @@ def table(args) -> str:
     ]
     for task in TASKS:
         curves = {
-            f: [curve(args.output_dir, args.backend, f, task, s) for s in args.seeds] for f in TRAIN_FREQS
+            f: [curve(args.results_dir, args.backend, f, task, s) for s in args.seeds] for f in TRAIN_FREQS
         }
         for step in args.report_steps:
             scores = {}
@@ -97,7 +124,9 @@ def table(args) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--output_dir", type=Path, required=True)
+    ap.add_argument("--output_dir", type=Path, default=Path("outputs/sac_check"), help="buffers, checkpoints")
+    ap.add_argument("--results_dir", type=Path, default=RESULTS, help="the finished runs' compact results")
+    ap.add_argument("--commit", action="store_true", help="git-commit each finished run's compact results")
     ap.add_argument("--backend", default="sbx", choices=("sbx", "sb3"))
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--eval_every", type=int, default=25_000)
@@ -110,12 +139,11 @@ def main() -> None:
         for task in TASKS:
             for seed in args.seeds:
                 for f in TRAIN_FREQS:
-                    if (
-                        run_dir(args.output_dir, args.backend, f, task, seed) / f"{task}_curve.json"
-                    ).exists():
+                    if curve(args.results_dir, args.backend, f, task, seed) is not None:
                         continue
                     print(" ".join(command(args, f, task, seed)), flush=True)
                     subprocess.run(command(args, f, task, seed), check=True)
+                    keep(args, f, task, seed)
     print(table(args))
 
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 from pathlib import Path
 
-from eval.sac_learning_check import TASKS, command, run_dir, table
+from eval.sac_learning_check import TASKS, command, curve, keep, run_dir, table
 
 
 def write_curve(out: Path, train_freq: int, task: str, seed: int, rates: dict[int, float]) -> None:
@@ -21,7 +22,8 @@ def write_curve(out: Path, train_freq: int, task: str, seed: int, rates: dict[in
 
 def test_table_verdicts_and_pending_cells(tmp_path):
     args = argparse.Namespace(
-        output_dir=tmp_path,
+        output_dir=tmp_path / "unused",
+        results_dir=tmp_path,
         backend="sbx",
         steps=200_000,
         eval_every=25_000,
@@ -40,3 +42,31 @@ def test_table_verdicts_and_pending_cells(tmp_path):
     assert f"| {TASKS[1]} | 100,000 | pending | pending | pending |" in table(args)
     cmd = command(args, 4, task, 1)
     assert "--sac.train_freq=4" in cmd and "--resume=true" in cmd and "--sac.eval_every=25000" in cmd
+
+
+def test_a_finished_run_is_kept_in_the_results_folder_and_committed(tmp_path):
+    """The compact results leave the (ignored) output folder for the repository, committed at once, so a fresh
+    clone sees the run as finished; the buffer and checkpoints stay behind."""
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    for key, value in (("user.email", "t@t"), ("user.name", "t")):
+        subprocess.run(["git", "-C", str(repo), "config", key, value], check=True)
+    args = argparse.Namespace(
+        output_dir=tmp_path / "outputs", results_dir=repo / "results", backend="sbx", commit=True
+    )
+    task = TASKS[1]
+    write_curve(args.output_dir, 2, task, 1, {25_000: 0.4})
+    source = run_dir(args.output_dir, "sbx", 2, task, 1)
+    (source / f"{task}_sac.json").write_text(json.dumps({"backend": "sbx", "train_freq": 2}))
+    (source / f"{task}.npz").write_bytes(b"a large buffer")
+    assert curve(args.results_dir, "sbx", 2, task, 1) is None
+    target = keep(args, 2, task, 1)
+    assert sorted(p.name for p in target.iterdir()) == [f"{task}_curve.json", f"{task}_sac.json"]
+    assert curve(args.results_dir, "sbx", 2, task, 1) == {25_000: 0.4}
+    tracked = subprocess.run(
+        ["git", "-C", str(repo), "ls-files"], capture_output=True, text=True, check=True
+    ).stdout.split()
+    folder = f"results/sbx_tf2/{task}_seed1"
+    assert tracked == [f"{folder}/{task}_curve.json", f"{folder}/{task}_sac.json"]
+    log = subprocess.run(["git", "-C", str(repo), "log", "--format=%s"], capture_output=True, text=True)
+    assert log.stdout.strip() == f"SAC learning check: sbx train_freq 2, {task} seed 1"

@@ -102,7 +102,7 @@ class Ledger:
             shutil.rmtree(target)
         os.replace(tmp, target)
         if self.commit:
-            self._commit(target, message)
+            commit_path(target, message, self.log)
         return target
 
     def restore(self, name: str, step_folder: Path) -> None:
@@ -116,30 +116,31 @@ class Ledger:
                 _copy(item, step_folder / item.name)
         shutil.copy2(source / DONE, step_folder / DONE)
 
-    def _commit(self, target: Path, message: str) -> None:
-        """`git add` + `git commit -- <entry>`, retried while another git command holds the index lock."""
-        try:
-            top = subprocess.run(
-                ["git", "-C", str(target), "rev-parse", "--show-toplevel"],
-                capture_output=True, text=True, check=True,
-            ).stdout.strip()  # fmt: skip
-        except (OSError, subprocess.CalledProcessError):
-            self.log(f"[ledger] {target} is not inside a git repository: recorded, not committed")
+
+def commit_path(target: Path, message: str, log: Callable[[str], None] = print) -> None:
+    """`git add` + `git commit -- <entry>`, retried while another git command holds the index lock."""
+    try:
+        top = subprocess.run(
+            ["git", "-C", str(target), "rev-parse", "--show-toplevel"],
+            capture_output=True, text=True, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        log(f"[ledger] {target} is not inside a git repository: recorded, not committed")
+        return
+    rel = os.path.relpath(target, top)
+    for attempt in range(10):
+        add = subprocess.run(["git", "-C", top, "add", "--", rel], capture_output=True, text=True)
+        commit = add.returncode == 0 and subprocess.run(
+            ["git", "-C", top, "commit", "-q", "-m", message, "--", rel], capture_output=True, text=True
+        )
+        if commit and commit.returncode == 0:
             return
-        rel = os.path.relpath(target, top)
-        for attempt in range(10):
-            add = subprocess.run(["git", "-C", top, "add", "--", rel], capture_output=True, text=True)
-            commit = add.returncode == 0 and subprocess.run(
-                ["git", "-C", top, "commit", "-q", "-m", message, "--", rel], capture_output=True, text=True
-            )
-            if commit and commit.returncode == 0:
-                return
-            err = (commit.stderr if commit else add.stderr) or ""
-            if "index.lock" not in err:
-                self.log(f"[ledger] git commit of {rel} failed: {err.strip()[:300]}")
-                return
-            time.sleep(0.5 * (attempt + 1))
-        self.log(f"[ledger] git commit of {rel} gave up: the index stayed locked")
+        err = (commit.stderr if commit else add.stderr) or ""
+        if "index.lock" not in err:
+            log(f"[ledger] git commit of {rel} failed: {err.strip()[:300]}")
+            return
+        time.sleep(0.5 * (attempt + 1))
+    log(f"[ledger] git commit of {rel} gave up: the index stayed locked")
 
 
 def done_record(name: str, cmd: list[str], digest: str, wall_s: float) -> dict:
