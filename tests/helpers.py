@@ -131,6 +131,10 @@ def fabricate_step_outputs(plan, rng, no_op: tuple[str, ...] = ()) -> dict[str, 
                 dones=dones,
                 success=success,
             )
+            if f"out/{s.meta['task']}_curve.json" in s.keep:  # a learning curve every n/4 env steps
+                points = [{"env_steps": n * k // 4, "success_rate": float(rng.integers(0, 21)) / 20}
+                          for k in range(1, 5)]  # fmt: skip
+                (folder / "out" / f"{s.meta['task']}_curve.json").write_text(json.dumps({"points": points}))
         elif kind == "eval":
             groups = {t: {"pc_success": float(rng.integers(0, 101))} for t in s.meta["tasks"]}
             (folder / "out" / "eval_info.json").write_text(json.dumps({"per_group": groups}))

@@ -3,10 +3,16 @@ learning-curve flags, kept resumable by the step runner; the older presets' SAC 
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
+from helpers import fabricate_step_outputs
+
 from eval.reproduce_lib.presets import MT10, PAPER_SCALE_SAC_ARGS, PRESETS
+from eval.reproduce_lib.report import write_report
 from eval.reproduce_lib.steps import Step, run_steps, step_dir
 from eval.reproduce_lib.tables import build_plan
 
@@ -19,11 +25,10 @@ def test_cpu_mt10_paper_plan():
     for s in data_runs:
         assert s.cmd[-len(PAPER_SCALE_SAC_ARGS) :] == list(PAPER_SCALE_SAC_ARGS) and s.resumable
         assert f"out/{s.meta['task']}_curve.json" in s.keep  # the ledger keeps the learning curve
-    # the SAC row at the fine-tune budget: one 100k run per task, seed 0
-    baselines = [s for s in plan.find(kind="sac") if s.meta["steps"] == 100_000]
-    assert sorted(s.meta["task"] for s in baselines) == sorted(MT10) and {
-        s.meta["seed"] for s in baselines
-    } == {0}
+    # SAC's rows come from the data runs (scored at 500k, and their curve at 100k): no SAC run of its own
+    assert {s.meta["steps"] for s in plan.find(kind="sac")} == {500_000}
+    scored = {s.meta["model"] for s in plan.find(kind="eval") if s.meta["model"].startswith("sac_")}
+    assert scored == {s.name for s in data_runs}
     runs = plan.find(kind="finetune")
     assert len(runs) == 3 * 10 * 3 and {s.meta["seed"] for s in runs} == {0, 1, 2}
     pretrain_data = plan.steps[plan.planners["multi"].data_step].meta
@@ -62,3 +67,47 @@ def test_cpu_mt10_paper_dry_run(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "--sac.steps=500000" in text and "--sac.checkpoint_every=25000 --resume=true" in text
     assert not (tmp_path / "cpu-mt10-paper").exists()
+
+
+def test_paper_preset_report_has_the_curve_row_the_goals_and_the_papers_numbers(tmp_path):
+    """At small budgets: SAC's row at the fine-tune budget is each data run's curve point there (no run of
+    its own), every goal is judged against the numbers it names, and the paper's rows stand beside ours."""
+    tasks = ("reach-v3", "push-v3", "drawer-close-v3")
+    p = dataclasses.replace(
+        PRESETS["cpu-mt10-paper"], pretrain_tasks=tasks, finetune_tasks=tasks, sac_steps=4000,
+        sac_baseline_steps=4000, sac_curve_rows=(2000,), seeds=(0,), forgetting_tasks=(),
+        goals=(("first_half_successes", 2), ("bc_mean", 101.0), ("sac_at_2000_mean", 0.0)),
+    )  # fmt: skip
+    plan = build_plan(p, ("main",), tmp_path / "work")
+    assert {s.meta["steps"] for s in plan.find(kind="sac")} == {4000}
+    written = fabricate_step_outputs(plan, np.random.default_rng(1))
+    status = run_steps(list(plan.steps.values()), plan.work, 2, log=lambda _: None)
+    losses = [0.5, 0.4, 0.35, 0.33, 0.32, 0.31, 0.305, 0.30, 0.30, 0.299]
+    log = "".join(f"INFO step:{k}K smpl:{k * 64}K loss:{x} grdn:0.5\n" for k, x in enumerate(losses, 1))
+    (step_dir(plan.work, plan.planners["multi"].step) / "log.txt").write_text(log)
+    results = json.loads((write_report(plan, tmp_path, status, 1.0).parent / "results.json").read_text())
+    text = (tmp_path / "report.md").read_text()
+    curve = {}
+    for t in tasks:
+        points = json.loads((plan.out(f"sac_{t}_n4000_seed0") / f"{t}_curve.json").read_text())["points"]
+        curve[t] = 100 * next(pt["success_rate"] for pt in points if pt["env_steps"] == 2000)
+    assert results["main"]["sac_at_2000"] == {t: [curve[t]] for t in tasks}
+    row = "| SAC from scratch, 2,000 env steps (the data runs' learning curve, 20 episodes) | "
+    mean_curve = np.mean(list(curve.values()))
+    assert row + " | ".join(f"{curve[t]:.1f}" for t in tasks) + f" | {mean_curve:.1f} |" in text
+    sac = {t: written[f"eval_sac_{t}_n4000_seed0"][t]["pc_success"] for t in tasks}
+    assert results["main"]["sac"] == {t: [sac[t]] for t in tasks}
+    # goals: counted from the data table, the means from the main table; a miss says by how much
+    holding = sum(results["data"][t]["first:0.5"]["success_share"] > 0 for t in tasks)
+    verdict = "met" if holding >= 2 else f"missed by {2 - holding:.1f}"
+    assert f"| tasks whose pre-training half holds a success (of 3) | >= 2 | {holding} | {verdict} |" in text
+    bc = np.mean([results["main"]["bc"][t][0] for t in tasks])
+    assert f"| >= 101 | {bc:.1f} | missed by {101 - bc:.1f} |" in text
+    assert f"| >= 0 | {mean_curve:.1f} | met |" in text
+    # the paper's numbers: per task where its MT10 set has the task (push, reach, drawer-close all do)
+    paper_row = "| the paper: SODP, sub-optimal pre-training | 68.7 | 33.3 | 100.0 | 65.27 (its 10 tasks) |"
+    assert paper_row in text
+    assert "(the paper: 65.27 vs single-task SAC 60.01 on its MT10 set.)" in text
+    # the planner's loss curve and whether it flattened: (0.30 + 0.299) / (0.305 + 0.30) - 1 = -1.0%
+    assert "Multi-task pre-training loss: 0.500 at 1,000, 0.400 at 2,000," in text
+    assert "the fifth before: -1.0%, flattened (flattened: within 3%" in text

@@ -20,7 +20,7 @@ from eval.reproduce_lib.results import read_results
 from eval.reproduce_lib.steps import Step, run_steps, step_dir
 from eval.reproduce_lib.tables import TABLES, build_plan
 from eval.reproduce_lib.tables.multitask import heldout_tasks
-from eval.reproduce_lib.verdicts import compare, ordering_verdicts
+from eval.reproduce_lib.verdicts import FAILS, HOLDS, WITHIN_NOISE, compare, ordering_verdicts
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -299,22 +299,25 @@ def test_ordering_verdicts_on_hand_made_numbers():
     v = {x.claim: x for x in ordering_verdicts(main, n_episodes=20)}
     kl = v["bc > kl"]
     assert kl.holds is True and kl.diff == pytest.approx(37.5) and kl.failing_tasks == ()
-    assert kl.within_noise is False and "**bc > kl: holds**" in kl.text
+    assert kl.within_noise is False and "**bc > kl: holds beyond 2 SE**" in kl.text and kl.outcome == HOLDS
     assert v["bc > pretrain"].holds is None and "not measured" in v["bc > pretrain"].text
     # 55 vs 35.5; per-task SEs ~5-8 points (binomial over 2 x 20 episodes dominates) -> 2 SE ~14 < 19.5
     none = v["bc > none"]
     assert none.holds is True and none.diff == pytest.approx(19.5) and none.within_noise is False
-    assert none.failing_tasks == ("t2",) and "It fails on t2" in none.text
+    assert none.failing_tasks == ("t2",) and "Not ahead on t2" in none.text
     only = v["SODP (bc) > BC-only"]
     assert only.holds is False and only.diff == pytest.approx(-25.0) and only.failing_tasks == ("t1", "t2")
-    assert "does not hold" in only.text
+    assert "**SODP (bc) > BC-only: fails beyond 2 SE**" in only.text and only.outcome == FAILS
     # single evaluations: binomial SEs over 20 episodes make a 7.5-point gap noise
     multi = v["multi-task > single-task pre-training (before fine-tuning)"]
     assert multi.holds is True and multi.diff == pytest.approx(7.5) and multi.within_noise is True
     assert multi.failing_tasks == ("t1",)
+    # ahead, but within noise: not a win
+    assert multi.outcome == WITHIN_NOISE and f"{multi.claim}: within noise**" in multi.text
     # ties do not count as holding; a task only one side has is left out
     tie = compare("a > b", {"t1": [50.0], "t3": [90.0]}, {"t1": [50.0]}, n_episodes=20)
     assert tie.holds is False and tie.diff == 0 and "1 task(s)" in tie.text and "(a tie)" in tie.text
+    assert tie.outcome == WITHIN_NOISE
     # 0% against 0% is still uncertain after a finite evaluation
     zero = compare("a > b", {"t1": [0.0, 0.0]}, {"t1": [0.0, 0.0]}, n_episodes=2)
     assert zero.within_noise is True and "2 standard errors = 0.0" not in zero.text

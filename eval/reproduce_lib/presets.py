@@ -68,6 +68,12 @@ class Preset:
     # Extra flags of every SAC run (backend, update ratio, checkpoints, learning curve); empty keeps the
     # commands, so the cached steps, of the presets that predate them.
     sac_args: tuple[str, ...] = ()
+    # Env steps at which each data run's own learning curve (`--sac.eval_every` in sac_args) gives a SAC row:
+    # SAC at a fine-tune's online budget without a run of its own.
+    sac_curve_rows: tuple[int, ...] = ()
+    # Goals the report checks, (goal, threshold): "first_half_successes" (tasks whose pre-training half holds
+    # a success, at least), "<method>_mean" (a main-table row's mean success in %, at least).
+    goals: tuple[tuple[str, float], ...] = ()
     # The pre-training command: lerobot-sodp-train (lerobot-train with the in-memory data path, the same
     # weights for the same seed) or lerobot-train itself.
     train_command: str = "lerobot-sodp-train"
@@ -325,9 +331,17 @@ class CpuMt10Paper(CpuMt10):
     name: str = "cpu-mt10-paper"
     sac_steps: int = 500_000
     sac_args: tuple[str, ...] = PAPER_SCALE_SAC_ARGS
-    # The SAC row at the fine-tune budget (100k) per seed; the data runs (500k) are scored too.
-    sac_baseline_steps: int | None = None
+    # SAC's rows: the data runs scored at the end of their 500k steps (eval_episodes episodes), and at the
+    # fine-tune's 100k from their learning curve (no SAC run of its own).
+    sac_baseline_steps: int | None = 500_000
     sac_baseline_seeds: tuple[int, ...] | None = (0,)
+    sac_curve_rows: tuple[int, ...] = (100_000,)
+    goals: tuple[tuple[str, float], ...] = (
+        ("first_half_successes", 8),
+        ("sac_mean", 50.0),
+        ("pretrained_multi_mean", 15.0),
+        ("bc_mean", 50.0),
+    )
     pretrain_steps: int = 100_000
     seeds: tuple[int, ...] = (0, 1, 2)
     multitask_seeds: tuple[int, ...] | None = ()

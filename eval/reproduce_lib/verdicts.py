@@ -19,9 +19,11 @@ CLAIMS = (
     ("SODP (bc) > BC-only", "bc", "bc_only"),
     ("multi-task > single-task pre-training (before fine-tuning)", "pretrained_multi", "pretrained_single"),
     ("multi-task > single-task pre-training (after SODP fine-tuning)", "bc", "single_bc"),
+    ("SODP (bc) > SAC from scratch", "bc", "sac"),
 )
 
 Numbers = dict[str, list[float]]  # task -> values (one per seed), in percent
+HOLDS, WITHIN_NOISE, FAILS = "holds beyond 2 SE", "within noise", "fails beyond 2 SE"
 
 
 def mean_std(values: list[float]) -> tuple[float, float | None]:
@@ -52,6 +54,10 @@ class Verdict:
     tasks: tuple[str, ...] = ()  # the tasks both sides have (the mean is over these)
     two_se: float | None = None  # 2 standard errors of the difference, in points
 
+    @property
+    def outcome(self) -> str | None:
+        return outcome(self.to_json())
+
     def to_json(self) -> dict:
         """The verdict as results.json keeps it, its text included (the report shows the text)."""
         return {
@@ -62,6 +68,16 @@ class Verdict:
             "failing_tasks": list(self.failing_tasks),
             "text": self.text,
         }
+
+
+def outcome(verdict: dict) -> str | None:
+    """One of three words for a verdict as results.json keeps it (None = not measured): an ordering holds or
+    fails only beyond 2 standard errors; a smaller difference either way is within noise, not a win."""
+    if verdict["holds"] is None:
+        return None
+    if verdict["within_noise"]:
+        return WITHIN_NOISE
+    return HOLDS if verdict["holds"] else FAILS
 
 
 def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episodes: int) -> Verdict:
@@ -83,16 +99,13 @@ def compare(claim: str, better: Numbers | None, worse: Numbers | None, n_episode
     per_task = "; ".join(
         f"{t}: {x:.1f} vs {y:.1f} ({'holds' if x > y else 'does not hold'})" for t, x, y in zip(tasks, a, b)
     )
-    verdict = "holds" if holds else ("does not hold (a tie)" if diff == 0 else "does not hold")
-    noise = (
-        f"within noise (|difference| <= 2 standard errors = {2 * se:.1f} points)"
-        if noisy
-        else f"beyond 2 standard errors ({2 * se:.1f} points)"
-    )
-    where = f" It fails on {', '.join(failing)}." if failing and holds else ""
+    verdict = WITHIN_NOISE if noisy else (HOLDS if holds else FAILS)
+    tie = " (a tie)" if diff == 0 else ""
+    where = f" Not ahead on {', '.join(failing)}." if failing and holds else ""
     text = (
-        f"**{claim}: {verdict}** on the mean over {len(tasks)} task(s): "
-        f"{np.mean(a):.1f}% vs {np.mean(b):.1f}% ({diff:+.1f} points, {noise}).{where} Per task: {per_task}."
+        f"**{claim}: {verdict}**{tie} on the mean over {len(tasks)} task(s): {np.mean(a):.1f}% vs "
+        f"{np.mean(b):.1f}% ({diff:+.1f} points; 2 standard errors = {2 * se:.1f} points).{where} "
+        f"Per task: {per_task}."
     )
     return Verdict(claim, holds, text, diff, noisy, failing, tuple(tasks), 2 * se)
 

@@ -9,11 +9,13 @@ the paper's orderings hold, and the learning curves. Its entry sits at the top l
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
+from eval.reproduce_lib import paper
 from eval.reproduce_lib.buffers import kept_or_read
 from eval.reproduce_lib.figures import aligned, mean_with_band, success_figure
 from eval.reproduce_lib.markdown import fmt_cell, md_table, mean_over_tasks, minutes
@@ -27,9 +29,10 @@ from eval.reproduce_lib.outputs import (
 )
 from eval.reproduce_lib.plan import Plan
 from eval.reproduce_lib.presets import CORE_VARIANTS, MAIN_SELECT, NEAR_OPTIMAL
-from eval.reproduce_lib.steps import Step
+from eval.reproduce_lib.steps import DONE, Step, step_dir
 from eval.reproduce_lib.tables.base import Table
-from eval.reproduce_lib.verdicts import Numbers, ordering_verdicts
+from eval.reproduce_lib.train_log import flattening, loss_curve, step_log
+from eval.reproduce_lib.verdicts import FAILS, HOLDS, WITHIN_NOISE, Numbers, ordering_verdicts, outcome
 from lerobot_sodp.finetune.metrics import read_metrics
 
 NAMES = {
@@ -127,11 +130,13 @@ def collect(plan: Plan) -> dict:
             "pretrained_single",
             *p.variants,
             *singles,
+            *(curve_row(n) for n in p.sac_curve_rows),
             "sac",
         ],
         "no_op": {v: no_op_tasks(plan, v) for v in ("bc", "bc_only") if v in p.variants},
         "verdicts": [v.to_json() for v in ordering_verdicts(main, p.eval_episodes)],
         "costs": _costs(plan),
+        "pretrain_loss": _pretrain_loss(plan),
         "curves": _curves(plan),
     }
 
@@ -164,6 +169,8 @@ def main_numbers(plan: Plan) -> dict[str, Numbers]:
         runs = finetune_numbers(plan, planner=f"single-{t}", variant="bc", task=t)
         if runs.get(t):
             table["single_bc"][t] = runs[t]
+    for n in p.sac_curve_rows:
+        table[curve_row(n)] = sac_curve_numbers(plan, n)
     table["sac"] = {}
     for s in plan.find(kind="sac", steps=p.baseline_sac_steps):
         if s.meta["task"] in p.finetune_tasks and s.meta["seed"] in p.baseline_seeds:
@@ -171,6 +178,26 @@ def main_numbers(plan: Plan) -> dict[str, Numbers]:
             if v is not None:
                 table["sac"].setdefault(s.meta["task"], []).append(v)
     return table
+
+
+def curve_row(env_steps: int) -> str:
+    return f"sac_at_{env_steps}"
+
+
+def sac_curve_numbers(plan: Plan, env_steps: int) -> Numbers:
+    """task -> [the data run's learning-curve success at `env_steps`, in %] for each finished data run whose
+    curve has that point."""
+    p = plan.preset
+    out: Numbers = {}
+    for task in p.finetune_tasks:
+        name = plan.sac(task, p.sac_steps, p.collect_seed)
+        path = plan.out(name) / f"{task}_curve.json"
+        if not (step_dir(plan.work, name) / DONE).exists() or not path.exists():
+            continue
+        points = {pt["env_steps"]: pt["success_rate"] for pt in json.loads(path.read_text())["points"]}
+        if env_steps in points:
+            out[task] = [100.0 * points[env_steps]]
+    return out
 
 
 def no_op_tasks(plan: Plan, variant: str) -> dict[str, list[int]]:
@@ -193,6 +220,16 @@ def _data(plan: Plan) -> dict[str, dict | None]:
         stats = kept_or_read(plan.sac_buffer(t))
         out[t] = None if stats["all"] is None else stats
     return out
+
+
+def _pretrain_loss(plan: Plan) -> dict | None:
+    """The multi-task planner's logged loss curve and whether it flattened (None: not trained yet)."""
+    multi = plan.planners["multi"]
+    folder = step_dir(plan.work, multi.step)
+    if not (folder / DONE).exists():
+        return None
+    curve = loss_curve(step_log(folder))
+    return {"curve": curve, "flattening": flattening(curve)} if curve else None
 
 
 def _ft_cost(plan: Plan, planners: tuple[str, ...], **meta) -> dict[str, float | None]:
@@ -267,8 +304,10 @@ def figure_tasks(results: dict) -> list[str]:
 
 
 def render(r: dict, p: SimpleNamespace) -> list[str]:
-    """The data, the main table, the cost per run and the orderings (`r`: the whole results.json)."""
-    return _data_section(r, p) + _main_table(r, p) + _costs_section(r, p) + _orderings(r)
+    """The data, the main table, the preset's goals, the cost per run and the orderings (`r`: the whole
+    results.json)."""
+    sections = (_data_section, _main_table, _goals_section, _costs_section)
+    return [line for section in sections for line in section(r, p)] + _orderings(r, p)
 
 
 def _data_section(r: dict, p: SimpleNamespace) -> list[str]:
@@ -298,7 +337,30 @@ def _name(key: str, p: SimpleNamespace) -> str:
     """A method's row label; SAC's says its budget when it is not the fine-tune's."""
     if key == "sac" and sac_budget(p) != p.ft_env_steps:
         return f"SAC from scratch, {sac_budget(p):,} env steps (the data runs)"
+    if key.startswith("sac_at_"):
+        episodes = next((a.split("=")[1] for a in p.sac_args if a.startswith("--sac.eval_episodes=")), "?")
+        return (
+            f"SAC from scratch, {int(key.removeprefix('sac_at_')):,} env steps (the data runs' learning "
+            f"curve, {episodes} episodes)"
+        )
     return NAMES[key]
+
+
+def _paper_rows(tasks: list[str]) -> list[list[str]]:
+    """The paper's MT10 rows: per task where its MT10 set has the task, its means over its own ten."""
+    sodp = paper.sodp_mt10_row(tasks)
+    return [
+        [
+            "the paper: SODP, sub-optimal pre-training",
+            *(f"{sodp[t]:.1f}" if t in sodp else "-" for t in tasks),
+            f"{paper.MT10_MEANS['bc']:.2f} (its 10 tasks)",
+        ],
+        [
+            "the paper: single-task SAC",
+            *("-" for _ in tasks),
+            f"{paper.MT10_MEANS['sac']:.2f} (its 10 tasks)",
+        ],
+    ]
 
 
 def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
@@ -323,7 +385,10 @@ def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
     lines = [
         "## Main table: success (%) on the fine-tune tasks",
         "",
-        md_table(["method", *tasks, "mean"], rows),
+        md_table(["method", *tasks, "mean"], rows + _paper_rows(tasks)),
+        "",
+        "The paper's rows (docs/method.md, \"4. The paper's numbers we compare against\") come from its own "
+        "choice of ten Meta-World tasks: per task where it shares ours, and its means over its ten.",
         "",
     ]
     if any(r["no_op"].values()):
@@ -334,6 +399,41 @@ def _main_table(r: dict, p: SimpleNamespace) -> list[str]:
             "",
         ]
     return lines
+
+
+def goal_checks(r: dict, p: SimpleNamespace) -> list[dict]:
+    """Each of the preset's goals against the numbers: measured value and met (None: not measured yet)."""
+    tasks = list(p.finetune_tasks)
+    checks = []
+    for goal, threshold in getattr(p, "goals", ()):
+        if goal == "first_half_successes":
+            stats = [s for s in r["data"].values() if s is not None]
+            complete = len(stats) == len(r["data"])
+            value = sum(s[p.main_select]["success_share"] > 0 for s in stats) if complete else None
+            what = f"tasks whose pre-training half holds a success (of {len(r['data'])})"
+        else:
+            method = goal.removesuffix("_mean")
+            means = [np.mean(v) for t in tasks if (v := r["main"].get(method, {}).get(t))]
+            value = float(np.mean(means)) if len(means) == len(tasks) else None
+            what = f"mean success (%) of {_name(method, p)}"
+        met = None if value is None else value >= threshold
+        checks.append({"goal": goal, "what": what, "threshold": threshold, "value": value, "met": met})
+    return checks
+
+
+def _goals_section(r: dict, p: SimpleNamespace) -> list[str]:
+    checks = goal_checks(r, p)
+    if not checks:
+        return []
+    rows = []
+    for c in checks:
+        if c["met"] is None:
+            verdict, value = "not measured yet", "-"
+        else:
+            value = f"{c['value']:.1f}" if isinstance(c["value"], float) else str(c["value"])
+            verdict = "met" if c["met"] else f"missed by {c['threshold'] - c['value']:.1f}"
+        rows.append([c["what"], f">= {c['threshold']:g}", value, verdict])
+    return ["## Goals", "", md_table(["goal", "target", "measured", "verdict"], rows), ""]
 
 
 def _costs_section(r: dict, p: SimpleNamespace) -> list[str]:
@@ -371,6 +471,7 @@ def _costs_section(r: dict, p: SimpleNamespace) -> list[str]:
             rows,
         ),
         "",
+        *_pretrain_loss_lines(r.get("pretrain_loss")),
         f"Up to {p.parallel} fine-tune, SAC or evaluation runs ran side by side (one core each); "
         f"{p.train_command} took {p.train_slots} cores. Wall times are per run, so they include that "
         "sharing.",
@@ -378,21 +479,37 @@ def _costs_section(r: dict, p: SimpleNamespace) -> list[str]:
     ]
 
 
-def _orderings(r: dict) -> list[str]:
-    verdicts = r["verdicts"]
+def _pretrain_loss_lines(loss: dict | None) -> list[str]:
+    if not loss:
+        return []
+    points = ", ".join(f"{loss_:.3f} at {step:,}" for step, loss_ in loss["curve"])
+    flat = loss["flattening"]
+    if flat is None:
+        verdict = "too few logged points to judge flattening"
+    else:
+        verdict = (
+            f"the last fifth of the points vs the fifth before: {100 * flat['change']:+.1f}%, "
+            + ("flattened" if flat["flattened"] else "not flattened")
+            + f" (flattened: within {100 * flat['tolerance']:.0f}%; `eval/reproduce_lib/train_log.py`)"
+        )
+    return [f"Multi-task pre-training loss: {points}; {verdict}.", ""]
+
+
+def _orderings(r: dict, p: SimpleNamespace) -> list[str]:
+    # judged again from the stored numbers, so a report of any date reads with today's three verdicts
+    verdicts = [v.to_json() for v in ordering_verdicts(r["main"], p.eval_episodes)]
     lines = ["## Does the paper's ordering hold here?", ""]
-    lines += [f"- {v['text']}" for v in verdicts]
+    lines += [
+        f"- {v['text']}" + (f" *({paper.CLAIMS[v['claim']]}.)*" if v["claim"] in paper.CLAIMS else "")
+        for v in verdicts
+    ]
     measured = [v for v in verdicts if v["holds"] is not None]
-    agree = [v["claim"] for v in measured if v["holds"]]
-    disagree = [v["claim"] for v in measured if not v["holds"]]
-    noisy = [v["claim"] for v in measured if v["within_noise"]]
+    by_outcome = {o: [v["claim"] for v in measured if outcome(v) == o] for o in (HOLDS, WITHIN_NOISE, FAILS)}
     lines += [
         "",
-        f"In short: {len(agree)} of {len(measured)} measured orderings agree with the paper"
-        + (f" ({'; '.join(agree)})" if agree else "")
-        + (f"; these do not: {'; '.join(disagree)}" if disagree else "")
-        + "."
-        + (f" Within noise at this scale: {'; '.join(noisy)}." if noisy else ""),
+        f"In short, of {len(measured)} measured orderings: "
+        + "; ".join(f"{len(c)} {o}" + (f" ({', '.join(c)})" if c else "") for o, c in by_outcome.items())
+        + ".",
         "",
         "Multi- vs single-task is compared twice on the fine-tune tasks: between the pre-trained planners, "
         "and after SODP fine-tuning of each (same budget and seeds); the transfer table, when run, compares "
