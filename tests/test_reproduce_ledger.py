@@ -437,3 +437,32 @@ def test_a_rebuilt_step_that_does_not_repeat_its_recorded_run_is_reported(tmp_pa
     else:
         assert len(flagged) == 1 and "out/metrics.csv" in flagged[0]
         assert json.loads(marker.read_text()) == {"differs_from_ledger": ["out/metrics.csv"]}
+
+
+def test_a_ray_step_command_records_its_own_process_group_before_it_runs(tmp_path):
+    """The record is the child's own (no parent writes it), and the command runs under the recorded pid, so
+    the next attempt's `_end_attempt` finds and ends it even when the worker died right after the fork."""
+    import os
+    import subprocess
+    import time
+
+    from eval.reproduce_lib.executors import ATTEMPT, _end_attempt, _running, recorded
+
+    marker = tmp_path / "started"
+    code = f"import pathlib, time; pathlib.Path({str(marker)!r}).write_text('x'); time.sleep(600)"
+    cmd = recorded([sys.executable, "-c", code], tmp_path / ATTEMPT)
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert json.loads((tmp_path / ATTEMPT).read_text()) == {"pgid": proc.pid}
+        assert os.getpgid(proc.pid) == proc.pid
+        cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().split(b"\0")
+        assert cmdline[:2] == [sys.executable.encode(), b"-c"]  # the command itself, not a shell around it
+        _end_attempt(tmp_path)
+        proc.wait(timeout=60)
+        assert not _running(proc.pid) and not (tmp_path / ATTEMPT).exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

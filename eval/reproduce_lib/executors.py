@@ -90,6 +90,14 @@ def _running(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+def recorded(cmd: list[str], attempt: Path) -> list[str]:
+    """`cmd` behind a shell that first records its own process group in `attempt`, then becomes `cmd`
+    (exec: the same pid). The child writes the record itself, before the command starts, so a worker killed
+    at any moment after the fork still leaves its command findable by the next attempt."""
+    script = 'printf \'{"pgid": %d}\' $$ > "$0.tmp" && mv "$0.tmp" "$0" && exec "$@"'
+    return ["/bin/sh", "-c", script, str(attempt), *cmd]
+
+
 def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: str, fresh: list[str]) -> int:
     """The body of one Ray task (run again by Ray when its worker dies): end what an earlier attempt left
     running, remove what it wrote (everything in the step folder but `fresh`, the files there before the
@@ -100,9 +108,8 @@ def _run_step(cmd: list[str], env: dict[str, str], cwd: str | None, log_path: st
         if item.name not in fresh:
             shutil.rmtree(item) if item.is_dir() and not item.is_symlink() else item.unlink()
     with open(log_path, "w") as fh:
-        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **env}, cwd=cwd,
-                                start_new_session=True)  # fmt: skip
-        (folder / ATTEMPT).write_text(json.dumps({"pgid": proc.pid}))
+        proc = subprocess.Popen(recorded(cmd, folder / ATTEMPT), stdout=fh, stderr=subprocess.STDOUT,
+                                env={**os.environ, **env}, cwd=cwd, start_new_session=True)  # fmt: skip
         try:
             code = proc.wait()
         except BaseException:  # ray.cancel raises KeyboardInterrupt in the task: the command must end too
