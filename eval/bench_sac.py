@@ -75,6 +75,10 @@ def main() -> None:
     for setting in SETTINGS:  # a multiple of every train_freq: no setting overshoots its budget
         if chunk % setting.train_freq or args.warmup % setting.train_freq or args.steps % args.rounds:
             raise SystemExit(f"--steps/--rounds and --warmup must be multiples of {setting.train_freq}")
+    from lerobot_sodp.data.collection.sac_backends import limit_to_one_cpu_thread
+
+    for backend in {s.backend for s in SETTINGS}:
+        limit_to_one_cpu_thread(backend)
     models = {
         s: warmed_up_model(args.task, s, args.steps, args.learning_starts, args.warmup) for s in SETTINGS
     }

@@ -52,6 +52,9 @@ def main() -> None:
     if not args.model.is_file():
         raise SystemExit(f"sac_eval: no SAC model at {args.model}")
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from lerobot_sodp.data.collection.sac_backends import limit_to_one_cpu_thread, model_backend
+
+    limit_to_one_cpu_thread(model_backend(args.model))
     info = evaluate_sac(args.model, args.task, args.n_episodes, args.seed)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.output.with_suffix(".tmp")

@@ -27,7 +27,7 @@ import lerobot_sodp  # noqa: F401  (registers our env configs and the sodp polic
 from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.data.collection.sac import RunSchedule, SACSettings
-from lerobot_sodp.data.collection.sac_backends import SAC_BACKENDS
+from lerobot_sodp.data.collection.sac_backends import SAC_BACKENDS, limit_to_one_cpu_thread
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts._help import help_requested, print_help
@@ -100,7 +100,8 @@ class CollectConfig(DatasetOutputConfig):
     behavior: str = "scripted"
     # Episodes per task (scripted, random, policy).
     n_episodes: int = 10
-    # Base seed: episode j of task i resets with seed + 1000*i + j; SAC uses seed + i.
+    # Base seed: episode j of task i resets with seed + i * n_episodes + j (no two episodes share a seed);
+    # SAC trains task i with seed + i.
     seed: int = 0
     # scripted: std of the Gaussian noise added to the expert's action.
     noise: float = 0.1
@@ -270,6 +271,7 @@ def main() -> None:
     with one_line_errors(PROG, config_errors=True):
         cfg = _parse()
     if cfg.behavior == "sac":
+        limit_to_one_cpu_thread(cfg.sac.backend)
         with one_line_errors(PROG):  # a bad task or an existing output is the user's; a crash is not
             buffers = collect_sac(cfg)
         logger.info(sac_summary(cfg, buffers))

@@ -20,10 +20,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from lerobot_sodp.cli_errors import ExistingOutputError, UsageError
+from lerobot_sodp.cli_errors import UsageError
 from lerobot_sodp.data.collection.sac import train_sac
 from lerobot_sodp.data.sources.flat_npz import episode_ends
 from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
+from lerobot_sodp.outputs import refuse_existing
 
 
 class PointCloudRecorder(gym.Wrapper):
@@ -60,8 +61,7 @@ def write_dp3_zarr(
     import zarr
 
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise ExistingOutputError(f"{path} already exists; pass --overwrite=true to replace it")
+    refuse_existing(path, overwrite=overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(path)
     tmp = staging_dir(path)
@@ -83,8 +83,7 @@ def train_sac_pointcloud(
     """Train SAC on `env`'s flat state (see `sac.train_sac`) and write `<out_dir>/<task>.zarr`."""
     out_dir = Path(out_dir)
     target = out_dir / f"{task}.zarr"
-    if target.exists() and not overwrite:
-        raise ExistingOutputError(f"{target} already exists; pass --overwrite=true to replace it")
+    refuse_existing(target, overwrite=overwrite)
     schedule = sac_kwargs.get("schedule")
     if sac_kwargs.get("resume") or (schedule is not None and schedule.checkpoint_every):
         # the recorded point clouds live in this process only

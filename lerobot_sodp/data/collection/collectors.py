@@ -121,6 +121,18 @@ def scripted_behavior(task: str, noise: float, random_action_prob: float, seed: 
     return act
 
 
+def episode_seed(seed: int, task_index: int, episode: int, n_episodes: int) -> int:
+    """The reset seed of episode `episode` (0 <= episode < n_episodes) of task `task_index`:
+    `seed + task_index * n_episodes + episode`.
+
+    No two episodes of a collection share one: dividing the offset `task_index * n_episodes + episode` by
+    `n_episodes` gives quotient `task_index` and remainder `episode`, and Euclid's division is unique, so
+    the offsets of T tasks' episodes are 0 .. T * n_episodes - 1, each once. Task 0 keeps `seed + episode`."""
+    if not 0 <= episode < n_episodes:
+        raise ValueError(f"episode {episode} is outside 0 .. {n_episodes - 1}")
+    return seed + task_index * n_episodes + episode
+
+
 def collect_episodes(
     make_env: Callable[[str], gym.Env],
     tasks: list[str],
@@ -129,15 +141,17 @@ def collect_episodes(
     seed: int,
     progress: bool = True,
 ):
-    """Yield `n_episodes` episodes per task; episode j of task i resets with seed `seed + 1000 * i + j`."""
+    """Yield `n_episodes` episodes per task; episode j of task i resets with `episode_seed(seed, i, j,
+    n_episodes)`, and task i's behaviour is seeded with its first episode's seed."""
     bar = progress_bar(total=n_episodes * len(tasks), desc="collecting", unit="ep", disable=not progress)
     successes = 0
     for i, task in enumerate(tasks):
         env = make_env(task)
         try:
-            act = behavior(task, seed + 1000 * i)
+            act = behavior(task, episode_seed(seed, i, 0, n_episodes))
             for j in range(n_episodes):
-                episode = rollout(env, act, seed=seed + 1000 * i + j, task=task)
+                reset_seed = episode_seed(seed, i, j, n_episodes)
+                episode = rollout(env, act, seed=reset_seed, task=task)
                 successes += bool(episode.frames[NEXT_SUCCESS].any())
                 bar.set_postfix(task=task, success=f"{successes}/{bar.n + 1}")
                 bar.update(1)
@@ -146,7 +160,7 @@ def collect_episodes(
                     logger.warning(
                         "task %s seed %d: skipped a %d-frame episode",
                         task,
-                        seed + 1000 * i + j,
+                        reset_seed,
                         len(episode.frames[ACTION]),
                     )
                     continue

@@ -26,7 +26,15 @@ import numpy as np
 from lerobot_sodp.cli_errors import ExistingOutputError, UsageError
 from lerobot_sodp.data.collection.sac_backends import sac_class
 from lerobot_sodp.data.collection.sac_policy_eval import evaluate_actor
-from lerobot_sodp.data.writing.staging import remove_stale_staging, remove_stale_staging_in, staging_dir
+from lerobot_sodp.data.writing.staging import (
+    finish_landing,
+    land,
+    landing_dir,
+    remove_stale_staging,
+    remove_stale_staging_in,
+    staging_dir,
+)
+from lerobot_sodp.outputs import refuse_existing
 from lerobot_sodp.progress import progress as progress_bar
 
 logger = logging.getLogger(__name__)
@@ -224,6 +232,16 @@ def _resume(ckpt: Path, flat: FlatStateEnv, settings: SACSettings, seed: int):
     return model, state["curve"], state["resumed_at"]
 
 
+def output_names(task: str, schedule: RunSchedule, save_sb3_buffer: bool) -> list[str]:
+    """The files a finished run writes into `out_dir`, its buffer first."""
+    names = [f"{task}.npz", f"{task}_sac.zip", f"{task}_sac.json"]
+    if schedule.eval_every:
+        names.append(f"{task}_curve.json")
+    if save_sb3_buffer:
+        names.append(f"{task}_replay_buffer.pkl")
+    return names
+
+
 def train_sac(
     env: gym.Env,
     task: str,
@@ -242,28 +260,70 @@ def train_sac(
     """Train SAC on `env` for `steps` env steps; write `<task>.npz` (every transition SAC saw, in order),
     the model and the run's record into `out_dir` (see the module docstring); return the buffer's path."""
     out_dir = Path(out_dir)
-    targets = [out_dir / f"{task}.npz", out_dir / f"{task}_sac.zip", out_dir / f"{task}_sac.json"]
-    if schedule.eval_every:
-        targets.append(out_dir / f"{task}_curve.json")
-    if save_sb3_buffer:
-        targets.append(out_dir / f"{task}_replay_buffer.pkl")
-    existing = [p for p in targets if p.exists()]
-    if existing and not overwrite:
-        raise ExistingOutputError(f"{existing[0]} already exists; pass --overwrite=true to replace it")
+    _finish_a_stopped_landing(out_dir, task)
+    names = output_names(task, schedule, save_sb3_buffer)
+    refuse_existing([out_dir / name for name in names], overwrite=overwrite)
     ckpt_root = checkpoint_root(out_dir, task)
-    ckpt = latest_checkpoint(ckpt_root)
-    if ckpt is not None and not resume:
-        if not overwrite:
-            raise ExistingOutputError(
-                f"{ckpt} is a checkpoint of an unfinished run; pass --resume=true to continue it or "
-                "--overwrite=true to start over"
-            )
-        shutil.rmtree(ckpt_root)
-        ckpt = None
+    ckpt = _checkpoint_to_resume(ckpt_root, resume, overwrite)
     if schedule.eval_every and make_eval_env is None:
         raise ValueError("eval_every needs make_eval_env")
 
     flat = FlatStateEnv(env)
+    model, state = _start(flat, ckpt, task, steps, seed, settings, schedule)
+    bar = progress_bar(total=steps, desc=f"SAC {task}", unit="step", disable=not progress)
+    if model.num_timesteps:
+        bar.update(model.num_timesteps)
+    callback = _bar_callback(bar, flat)
+    fresh = ckpt is None
+    for end in segment_ends(steps, schedule, start=model.num_timesteps):
+        learn_exactly(model, end - model.num_timesteps, fresh, callback)
+        fresh = False
+        if schedule.eval_every and end % schedule.eval_every == 0:
+            state["curve"].append(_curve_point(model, make_eval_env, schedule))
+            bar.set_postfix(eval_success=f"{state['curve'][-1]['success_rate']:.2f}")
+        if schedule.checkpoint_every and end % schedule.checkpoint_every == 0 and end < steps:
+            end_episode_here(model, flat, seed)
+            write_checkpoint(ckpt_root, model, flat, state)
+    bar.close()
+    _write_outputs(model, flat, out_dir, task, names, state)
+    shutil.rmtree(ckpt_root, ignore_errors=True)
+    flat.close()
+    return out_dir / names[0]
+
+
+def _finish_a_stopped_landing(out_dir: Path, task: str) -> None:
+    """Outputs of a finished run whose process stopped while moving them into place: moved the rest of
+    the way, its checkpoints removed, as the run itself would have done."""
+    if finish_landing(landing_dir(out_dir / task), f"{task}.npz"):
+        logger.info(f"Moved the outputs of a finished SAC {task} run into place (it stopped while moving)")
+        shutil.rmtree(checkpoint_root(out_dir, task), ignore_errors=True)
+
+
+def _checkpoint_to_resume(ckpt_root: Path, resume: bool, overwrite: bool) -> Path | None:
+    """The checkpoint a run continues from: the latest with --resume=true; an unfinished run's checkpoints
+    are refused without a flag and removed with --overwrite=true."""
+    ckpt = latest_checkpoint(ckpt_root)
+    if ckpt is None or resume:
+        return ckpt
+    if not overwrite:
+        raise ExistingOutputError(
+            f"{ckpt} is a checkpoint of an unfinished run; pass --resume=true to continue it or "
+            "--overwrite=true to start over"
+        )
+    shutil.rmtree(ckpt_root)
+    return None
+
+
+def _start(
+    flat: FlatStateEnv,
+    ckpt: Path | None,
+    task: str,
+    steps: int,
+    seed: int,
+    settings: SACSettings,
+    schedule: RunSchedule,
+) -> tuple:
+    """A new model, or the checkpoint's; and the run's state (what a checkpoint saves, curve included)."""
     resumed_at: list[int] = []
     if ckpt is not None:
         model, curve, resumed_at = _resume(ckpt, flat, settings, seed)
@@ -280,31 +340,12 @@ def train_sac(
         "seed": seed,
         "steps": steps,
         "settings": _json_settings(settings),
-        "terminate_on_success": getattr(env.unwrapped, "terminate_on_success", None),
+        "terminate_on_success": getattr(flat.env.unwrapped, "terminate_on_success", None),
         "schedule": asdict(schedule),
         "curve": curve,
         "resumed_at": resumed_at,
     }
-
-    bar = progress_bar(total=steps, desc=f"SAC {task}", unit="step", disable=not progress)
-    if model.num_timesteps:
-        bar.update(model.num_timesteps)
-    callback = _bar_callback(bar, flat)
-    fresh = ckpt is None
-    for end in segment_ends(steps, schedule, start=model.num_timesteps):
-        learn_exactly(model, end - model.num_timesteps, fresh, callback)
-        fresh = False
-        if schedule.eval_every and end % schedule.eval_every == 0:
-            curve.append(_curve_point(model, make_eval_env, schedule))
-            bar.set_postfix(eval_success=f"{curve[-1]['success_rate']:.2f}")
-        if schedule.checkpoint_every and end % schedule.checkpoint_every == 0 and end < steps:
-            end_episode_here(model, flat, seed)
-            write_checkpoint(ckpt_root, model, flat, state)
-    bar.close()
-    _write_outputs(model, flat, out_dir, task, targets, state)
-    shutil.rmtree(ckpt_root, ignore_errors=True)
-    flat.close()
-    return targets[0]
+    return model, state
 
 
 def learn_exactly(model, steps: int, reset: bool, callback) -> None:
@@ -348,29 +389,35 @@ def _curve_point(model, make_eval_env: Callable[[], gym.Env], schedule: RunSched
     return {"env_steps": int(model.num_timesteps), **scores}
 
 
-def _write_outputs(model, flat: FlatStateEnv, out_dir: Path, task: str, targets: list[Path], state: dict):
+def _write_outputs(model, flat: FlatStateEnv, out_dir: Path, task: str, names: list[str], state: dict):
+    """Write every output into a staging folder, then land them together (`staging.land`): a run stopped
+    before that leaves the previous outputs and its checkpoint as they were; one stopped after it has
+    them moved into place by the next call."""
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(out_dir / task)
     tmp = staging_dir(out_dir / task)
     tmp.mkdir()
+    try:
+        _stage_outputs(tmp, model, flat, task, names, state)
+        land(tmp, landing_dir(out_dir / task), last=names[0])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _stage_outputs(tmp: Path, model, flat: FlatStateEnv, task: str, names: list[str], state: dict) -> None:
     record = {
         **{k: v for k, v in state.items() if k != "curve"},
         "env_steps": int(model.num_timesteps),
         "gradient_updates": int(model._n_updates),
         "model_class": f"{type(model).__module__}.{type(model).__name__}",
     }
-    try:
-        np.savez(tmp / f"{task}.npz", **flat.buffer())
-        model.save(tmp / f"{task}_sac.zip")
-        (tmp / f"{task}_sac.json").write_text(json.dumps(record, indent=1) + "\n")
-        if any(t.name == f"{task}_curve.json" for t in targets):
-            sched = state["schedule"]
-            curve = {"task": task, "episodes": sched["eval_episodes"], "first_seed": sched["eval_seed"],
-                     "deterministic": True, "points": state["curve"]}  # fmt: skip
-            (tmp / f"{task}_curve.json").write_text(json.dumps(curve, indent=1) + "\n")
-        if any(t.name == f"{task}_replay_buffer.pkl" for t in targets):
-            model.save_replay_buffer(tmp / f"{task}_replay_buffer.pkl")
-        for target in targets:
-            (tmp / target.name).replace(target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    np.savez(tmp / f"{task}.npz", **flat.buffer())
+    model.save(tmp / f"{task}_sac.zip")
+    (tmp / f"{task}_sac.json").write_text(json.dumps(record, indent=1) + "\n")
+    if f"{task}_curve.json" in names:
+        sched = state["schedule"]
+        curve = {"task": task, "episodes": sched["eval_episodes"], "first_seed": sched["eval_seed"],
+                 "deterministic": True, "points": state["curve"]}  # fmt: skip
+        (tmp / f"{task}_curve.json").write_text(json.dumps(curve, indent=1) + "\n")
+    if f"{task}_replay_buffer.pkl" in names:
+        model.save_replay_buffer(tmp / f"{task}_replay_buffer.pkl")

@@ -13,28 +13,37 @@ import zipfile
 from pathlib import Path
 
 SAC_BACKENDS = ("sbx", "sb3")
+XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
-def _limit_jax_to_one_thread() -> None:
-    """XLA's CPU client starts a thread per core; one collector is meant to use one core."""
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+def limit_to_one_cpu_thread(backend: str) -> None:
+    """Process-wide: run `backend`'s framework on one CPU thread, as one collector is meant to use one core
+    (sb3: torch's intra-op thread count; sbx: XLA's CPU client without its per-core thread pool, which the
+    environment variables set only before JAX starts its backend). Console scripts call it before
+    training; library functions leave the process's settings alone."""
+    check_backend(backend)
+    if backend == "sb3":
+        import torch
+
+        torch.set_num_threads(1)
+    else:
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+        os.environ.setdefault("XLA_FLAGS", XLA_ONE_THREAD)
+
+
+def check_backend(backend: str) -> str:
+    if backend not in SAC_BACKENDS:
+        raise ValueError(f"Unknown SAC backend {backend!r}; expected one of {SAC_BACKENDS}")
+    return backend
 
 
 def sac_class(backend: str):
-    """The SAC class of `backend` (imports its framework, pinned to one CPU thread)."""
-    if backend == "sb3":
-        import torch
+    """The SAC class of `backend` (imports its framework; `limit_to_one_cpu_thread` pins its threads)."""
+    if check_backend(backend) == "sb3":
         from stable_baselines3 import SAC
-
-        torch.set_num_threads(1)
-        return SAC
-    if backend == "sbx":
-        _limit_jax_to_one_thread()
+    else:
         from sbx import SAC
-
-        return SAC
-    raise ValueError(f"Unknown SAC backend {backend!r}; expected one of {SAC_BACKENDS}")
+    return SAC
 
 
 def model_backend(path: Path) -> str:

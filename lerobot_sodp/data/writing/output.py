@@ -4,8 +4,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_sodp.cli_errors import ExistingOutputError
 from lerobot_sodp.data.writing.writer import Episode, describe, write_dataset
+from lerobot_sodp.outputs import refuse_existing
 
 
 @dataclass
@@ -33,11 +33,9 @@ class DatasetOutputConfig:
     def refuse_existing_root(self) -> Path:
         """The output root, refused before any work is done if it exists and --overwrite is not set."""
         root = self.output_root()
-        if root.exists() and not self.overwrite:
-            raise ExistingOutputError(
-                f"Output root {root} already exists; pass --overwrite=true to replace it or choose another "
-                "--root"
-            )
+        refuse_existing(
+            root, overwrite=self.overwrite, label="Output root ", alternative="choose another --root"
+        )
         return root
 
     def write(

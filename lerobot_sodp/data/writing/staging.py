@@ -3,6 +3,11 @@
 A process killed mid-write (SIGKILL, OOM, power) leaves only that sibling, `.<name>.tmp-<pid>-<id>`: never a
 half-written output. The next writer of the same output removes the siblings whose process is gone, so a
 rerun with the same flags needs no `--overwrite` and leaves no litter.
+
+A set of files that must appear together beside other outputs (a SAC run's buffer, model and record) is
+staged the same way, then committed in one rename of the staging folder to `.<name>.landing`; its files
+are moved into place from there, the primary one last. A process killed while they move leaves the landing
+folder, and the next writer finishes the move (`finish_landing`), so the set is never lost or half new.
 """
 
 from __future__ import annotations
@@ -74,3 +79,35 @@ def move_into_place(tmp: Path, target: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
     else:
         tmp.rename(target)
+
+
+def landing_dir(target: Path) -> Path:
+    """Where the committed files of `target`'s output set wait to be moved beside it."""
+    target = Path(target)
+    return target.parent / f".{target.name}.landing"
+
+
+def land(tmp: Path, landing: Path, last: str) -> None:
+    """Move the files staged in `tmp` into `landing`'s parent as one set: renaming `tmp` to `landing`
+    commits them; then `finish_landing`."""
+    tmp.rename(landing)
+    finish_landing(landing, last)
+
+
+def finish_landing(landing: Path, last: str) -> bool:
+    """Move each file of a committed `landing` folder into its parent, replacing what is there, and remove
+    the folder; False if there is none. The old `last` (the primary output, which readers look for) goes
+    first and the new one comes last, so while files move no primary output stands beside the other set's
+    files."""
+    if not landing.is_dir():
+        return False
+    dest = landing.parent
+    names = sorted(p.name for p in landing.iterdir())
+    if last in names:
+        names.remove(last)
+        names.append(last)
+        (dest / last).unlink(missing_ok=True)
+    for name in names:
+        (landing / name).replace(dest / name)
+    landing.rmdir()
+    return True

@@ -40,6 +40,7 @@ from lerobot.utils.utils import flatten_dict
 
 from lerobot_sodp.data.writing.fast_stats import episode_stats
 from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
+from lerobot_sodp.outputs import refuse_existing
 from lerobot_sodp.progress import progress
 
 logger = logging.getLogger(__name__)
@@ -88,13 +89,12 @@ def write_dataset(
     `meta/provenance.json` and into the dataset card `README.md`. `total` (episode count) only sizes the
     progress bar.
 
-    Raises FileExistsError if `root` exists and `overwrite` is False (checked before reading any
-    episode), ValueError on an episode that does not match `features`. On any error nothing is left at
-    `root` (and an existing `root` is untouched).
+    Raises `ExistingOutputError` (a FileExistsError) if `root` exists and `overwrite` is False (checked
+    before reading any episode), ValueError on an episode that does not match `features`. On any error
+    nothing is left at `root` (and an existing `root` is untouched).
     """
     root = Path(root)
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"Output root {root} already exists; pass overwrite=True (--overwrite=true).")
+    refuse_existing(root, overwrite=overwrite, label="Output root ")
     root.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(root)  # what a killed run of the same output left
     tmp = staging_dir(root)
