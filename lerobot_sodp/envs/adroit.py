@@ -38,11 +38,12 @@ from lerobot_sodp.envs.adroit_config import (
     PROPRIO_CHOICES,
     proprio_dim,
 )
+from lerobot_sodp.envs.sim_task import SimTaskEnv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-class AdroitPointCloudEnv(gym.Env):
+class AdroitPointCloudEnv(SimTaskEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": ADROIT_FPS}
 
     def __init__(
@@ -64,23 +65,22 @@ class AdroitPointCloudEnv(gym.Env):
         render_mode: str = "rgb_array",
     ):
         """`pointcloud=False` skips depth rendering (zero clouds): the benchmark's no-render baseline."""
-        super().__init__()
         if task not in ADROIT_TASKS:
             raise ValueError(f"Unknown Adroit task '{task}'; expected one of {sorted(ADROIT_TASKS)}")
-        if not 1 <= episode_length <= ADROIT_MAX_EPISODE_STEPS:
-            raise ValueError(
-                f"episode_length must be in [1, {ADROIT_MAX_EPISODE_STEPS}], got {episode_length}"
-            )
+        super().__init__(
+            task,
+            episode_length=episode_length,
+            max_episode_steps=ADROIT_MAX_EPISODE_STEPS,
+            terminate_on_success=terminate_on_success,
+            render_mode=render_mode,
+            action_dim=ADROIT_ACTION_DIMS[task],
+            state_dim=ADROIT_FULL_OBS_DIMS[task],
+        )
         if proprio not in PROPRIO_CHOICES:
             raise ValueError(f"proprio must be one of {PROPRIO_CHOICES}, got '{proprio}'")
         if point_dim not in (3, 6):
             raise ValueError(f"point_dim must be 3 (xyz) or 6 (xyz + rgb), got {point_dim}")
         default_low, default_high = ADROIT_CROP_BOXES[task]
-        self.task = task
-        self.task_description = task
-        self.render_mode = render_mode
-        self.terminate_on_success = terminate_on_success
-        self._max_episode_steps = episode_length
         self.camera_name = camera_name
         self.image_size = (image_height, image_width)
         self.n_points = n_points
@@ -101,14 +101,13 @@ class AdroitPointCloudEnv(gym.Env):
                 ),
             }
         )
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(ADROIT_ACTION_DIMS[task],), dtype=np.float32)
-        # Built on first reset, inside the (possibly forkserver) worker: GL contexts do not survive pickling.
-        self._env = None
         self._camera = None
         self._video = None
         self._fps_rng = np.random.default_rng()
-        self._last_obs = np.zeros(ADROIT_FULL_OBS_DIMS[task], dtype=np.float32)
-        self._steps = 0
+
+    @property
+    def benchmark(self) -> str:
+        return f"Adroit {self.task}"
 
     def _ensure_env(self) -> None:
         if self._env is not None:
@@ -143,10 +142,6 @@ class AdroitPointCloudEnv(gym.Env):
         self._ensure_env()
         return self._camera
 
-    def state_vector(self) -> np.ndarray:
-        """The full flat gymnasium-robotics observation (39 / 46 / 45), as a state-based SAC agent sees it."""
-        return self._last_obs.copy()
-
     def _observation(self) -> dict[str, np.ndarray]:
         data = self._env.data
         if self._camera is not None:
@@ -162,30 +157,8 @@ class AdroitPointCloudEnv(gym.Env):
         if seed is not None:
             self._fps_rng = np.random.default_rng(seed)
         raw_obs, _ = self._env.reset(seed=seed, options=options)
-        self._steps = 0
-        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
+        self._start_episode(raw_obs)
         return self._observation(), {"is_success": False, "task": self.task}
-
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
-        self._ensure_env()
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != self.action_space.shape:
-            raise ValueError(
-                f"Adroit {self.task} action must have shape {self.action_space.shape}, got {action.shape}"
-            )
-        raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
-        self._steps += 1
-        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
-        success = bool(info.get("success", False))
-        terminated = success and self.terminate_on_success
-        truncated = self._steps >= self._max_episode_steps
-        return (
-            self._observation(),
-            float(reward),
-            terminated,
-            truncated,
-            {"is_success": success, "task": self.task},
-        )
 
     def render(self) -> np.ndarray:
         """(render_size, render_size, 3) uint8 frame from `render_camera` (lerobot-eval's videos)."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
@@ -17,6 +18,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot_sodp.cli_errors import UsageError
 from lerobot_sodp.constants import ACTION, OBS_POINTCLOUD, OBS_STATE
 from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.sim_task import check_episode_length
 
 ADROIT_TASKS: dict[str, str] = {
     "door": "AdroitHandDoor-v1",
@@ -69,8 +71,6 @@ class AdroitEnvConfig(FinetuneEnvConfig):
     fps: int = ADROIT_FPS
     # gymnasium-robotics' own limit is 200 steps; shorter episodes are allowed, longer are not.
     episode_length: int = ADROIT_MAX_EPISODE_STEPS
-    # End the episode at the first success (lerobot-eval counts an episode as a success if any step is).
-    terminate_on_success: bool = True
     # Depth camera of the point cloud (a camera of the scene; `fixed` sees the table top closest), its size.
     camera_name: str = "fixed"
     image_width: int = 84
@@ -91,13 +91,18 @@ class AdroitEnvConfig(FinetuneEnvConfig):
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pointcloud": OBS_POINTCLOUD}
     )
 
+    worker_modules: ClassVar[tuple[str, ...]] = (
+        __name__,
+        "lerobot_sodp.envs.adroit",
+        "gymnasium_robotics",
+        "mujoco",
+        "open3d",
+    )
+
     def __post_init__(self) -> None:
         self.task = check_adroit_task(self.task)
-        if not 1 <= self.episode_length <= ADROIT_MAX_EPISODE_STEPS:
-            raise ValueError(
-                f"--env.episode_length must be in [1, {ADROIT_MAX_EPISODE_STEPS}] (gymnasium-robotics' "
-                f"limit); got {self.episode_length}."
-            )
+        limit = " (gymnasium-robotics' limit)"
+        check_episode_length(self.episode_length, ADROIT_MAX_EPISODE_STEPS, "--env.episode_length", limit)
         if self.point_dim not in (3, 6):
             raise ValueError(f"--env.point_dim must be 3 (xyz) or 6 (xyz + rgb); got {self.point_dim}.")
         if self.n_points < 1 or self.image_width < 1 or self.image_height < 1:
@@ -140,11 +145,6 @@ class AdroitEnvConfig(FinetuneEnvConfig):
     def task_names(self) -> list[str]:
         return [self.task]
 
-    @property
-    def worker_modules(self) -> tuple[str, ...]:
-        """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
-        return (__name__, "lerobot_sodp.envs.adroit", "gymnasium_robotics", "mujoco", "open3d")
-
     def make_single_env(
         self, task: str | None = None, *, terminate_on_success: bool | None = None
     ) -> gym.Env:
@@ -153,15 +153,5 @@ class AdroitEnvConfig(FinetuneEnvConfig):
 
         task = self.task if task is None else check_adroit_task(task)
         low, high = self.crop_box(task)
-        kwargs = self.gym_kwargs
-        if terminate_on_success is not None:
-            kwargs["terminate_on_success"] = terminate_on_success
+        kwargs = self.env_kwargs(terminate_on_success)
         return AdroitPointCloudEnv(task=task, crop_low=low, crop_high=high, **kwargs)
-
-    def create_envs(
-        self, n_envs: int, use_async_envs: bool = False
-    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """{task_name: {0: VectorEnv}}, as lerobot-eval expects."""
-        from lerobot_sodp.envs.vector import make_eval_envs
-
-        return make_eval_envs(self, n_envs, use_async_envs)

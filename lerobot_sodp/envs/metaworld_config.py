@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
@@ -23,6 +24,7 @@ from lerobot_sodp.constants import (
     OBS_STATE,
 )
 from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.sim_task import check_episode_length
 
 MT10_TASKS: tuple[str, ...] = (
     "reach-v3",
@@ -88,8 +90,6 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
     fps: int = METAWORLD_FPS
     # Meta-World's own limit is 500 steps; shorter episodes are allowed, longer are not.
     episode_length: int = METAWORLD_MAX_EPISODE_STEPS
-    # End the episode at the first success (lerobot-eval counts an episode as a success if any step is).
-    terminate_on_success: bool = True
     # Camera and size of `render()` frames (used for lerobot-eval's videos only; the policy sees state).
     camera_name: str = "corner2"
     render_size: int = 224
@@ -107,12 +107,16 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
     )
 
+    worker_modules: ClassVar[tuple[str, ...]] = (
+        __name__,
+        "lerobot_sodp.envs.metaworld_state",
+        "metaworld",
+        "mujoco",
+    )
+
     def __post_init__(self) -> None:
-        if not 1 <= self.episode_length <= METAWORLD_MAX_EPISODE_STEPS:
-            raise ValueError(
-                f"--env.episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}] (Meta-World's limit); "
-                f"got {self.episode_length}."
-            )
+        limit = " (Meta-World's limit)"
+        check_episode_length(self.episode_length, METAWORLD_MAX_EPISODE_STEPS, "--env.episode_length", limit)
         from lerobot_sodp.envs.metaworld_state import observation_dims
 
         types = {"agent_pos": FeatureType.STATE, "environment_state": FeatureType.ENV}
@@ -139,11 +143,6 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
     def task_names(self) -> list[str]:
         return resolve_metaworld_tasks(self.task)
 
-    @property
-    def worker_modules(self) -> tuple[str, ...]:
-        """What an async env worker imports (preloaded once in the forkserver, shared by all workers)."""
-        return (__name__, "lerobot_sodp.envs.metaworld_state", "metaworld", "mujoco")
-
     def make_single_env(
         self, task: str | None = None, *, terminate_on_success: bool | None = None
     ) -> gym.Env:
@@ -155,15 +154,5 @@ class MetaworldStateEnvConfig(FinetuneEnvConfig):
             if len(names) != 1:
                 raise ValueError(f"make_single_env needs a task: this config names {len(names)} tasks.")
             task = names[0]
-        kwargs = self.gym_kwargs
-        if terminate_on_success is not None:
-            kwargs["terminate_on_success"] = terminate_on_success
+        kwargs = self.env_kwargs(terminate_on_success)
         return MetaworldStateEnv(task=task, **kwargs)
-
-    def create_envs(
-        self, n_envs: int, use_async_envs: bool = False
-    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """{task_name: {0: VectorEnv}}, one group per task, as lerobot-eval expects for multi-task suites."""
-        from lerobot_sodp.envs.vector import make_eval_envs
-
-        return make_eval_envs(self, n_envs, use_async_envs)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -23,6 +22,7 @@ from lerobot_sodp.constants import (
     METAWORLD_MAX_EPISODE_STEPS,
     METAWORLD_OBS_DIM,
 )
+from lerobot_sodp.envs.sim_task import SimTaskEnv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -38,7 +38,8 @@ def observation_dims(split_state: bool) -> dict[str, int]:
     return {"agent_pos": METAWORLD_AGENT_DIM, "environment_state": METAWORLD_OBS_DIM - METAWORLD_AGENT_DIM}
 
 
-class MetaworldStateEnv(gym.Env):
+class MetaworldStateEnv(SimTaskEnv):
+    benchmark = "Meta-World"
     metadata = {"render_modes": ["rgb_array"], "render_fps": METAWORLD_FPS}
 
     def __init__(
@@ -53,33 +54,28 @@ class MetaworldStateEnv(gym.Env):
         render_frames: bool = True,
         split_state: bool = False,
     ):
-        super().__init__()
-        if not 1 <= episode_length <= METAWORLD_MAX_EPISODE_STEPS:
-            raise ValueError(
-                f"episode_length must be in [1, {METAWORLD_MAX_EPISODE_STEPS}], got {episode_length}"
-            )
-        self.task = task
-        self.task_description = task
-        self.render_mode = render_mode
+        super().__init__(
+            task,
+            episode_length=episode_length,
+            max_episode_steps=METAWORLD_MAX_EPISODE_STEPS,
+            terminate_on_success=terminate_on_success,
+            render_mode=render_mode,
+            action_dim=METAWORLD_ACTION_DIM,
+            state_dim=METAWORLD_OBS_DIM,
+        )
         self.camera_name = camera_name
         self.render_size = render_size
         self.render_shadows = render_shadows
         self.render_frames = render_frames
-        self.terminate_on_success = terminate_on_success
         self.split_state = split_state
-        self._max_episode_steps = episode_length
         self.observation_space = spaces.Dict(
             {
                 key: spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
                 for key, dim in observation_dims(split_state).items()
             }
         )
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(METAWORLD_ACTION_DIM,), dtype=np.float32)
-        self._env = None  # built on first reset, inside the (possibly forked) worker process
         self._tasks: list = []
         self._task_rng = np.random.default_rng()
-        self._last_obs = np.zeros(METAWORLD_OBS_DIM, dtype=np.float32)
-        self._steps = 0
 
     def _ensure_env(self) -> None:
         if self._env is not None:
@@ -106,10 +102,6 @@ class MetaworldStateEnv(gym.Env):
         self._ensure_env()
         return self._env
 
-    def state_vector(self) -> np.ndarray:
-        """The flat 39-d task observation, as an SB3 SAC agent sees it."""
-        return self._last_obs.copy()
-
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict[str, Any]]:
         super().reset(seed=seed)
         self._ensure_env()
@@ -118,29 +110,12 @@ class MetaworldStateEnv(gym.Env):
         task_index = int(self._task_rng.integers(len(self._tasks)))
         self._env.set_task(self._tasks[task_index])
         raw_obs, _ = self._env.reset(seed=seed)
-        self._steps = 0
-        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
+        self._start_episode(raw_obs)
         return self._observation(), {
             "is_success": False,
             "task": self.task,
             "task_index": task_index,
         }
-
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
-        self._ensure_env()
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (METAWORLD_ACTION_DIM,):
-            raise ValueError(
-                f"Meta-World action must have shape ({METAWORLD_ACTION_DIM},), got {action.shape}"
-            )
-        raw_obs, reward, _, _, info = self._env.step(np.clip(action, -1.0, 1.0))
-        self._steps += 1
-        self._last_obs = np.asarray(raw_obs, dtype=np.float32)
-        success = bool(info.get("success", 0.0))
-        terminated = success and self.terminate_on_success
-        truncated = self._steps >= self._max_episode_steps
-        out_info = {"is_success": success, "task": self.task}
-        return self._observation(), float(reward), terminated, truncated, out_info
 
     def _observation(self) -> dict[str, np.ndarray]:
         if not self.split_state:

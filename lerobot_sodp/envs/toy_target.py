@@ -105,8 +105,6 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
     success_distance: float = 0.5
     # Steps per episode.
     episode_length: int = 16
-    # End the episode at the first success.
-    terminate_on_success: bool = True
     # Kill the worker process at this env step, once (needs crash_marker); None = never.
     crash_at_step: int | None = None
     # File created by the first crash, so that the restarted worker does not crash again.
@@ -154,17 +152,7 @@ class ToyTargetEnvConfig(FinetuneEnvConfig):
     def make_single_env(
         self, task: str | None = None, *, terminate_on_success: bool | None = None
     ) -> gym.Env:
-        kwargs = self.gym_kwargs
-        if terminate_on_success is not None:
-            kwargs["terminate_on_success"] = terminate_on_success
+        kwargs = self.env_kwargs(terminate_on_success)
         if task is not None and "@" in task:
             kwargs["target"] = float(task.split("@", 1)[1])
         return ToyTargetEnv(**kwargs)
-
-    def create_envs(
-        self, n_envs: int, use_async_envs: bool = False
-    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """{task_name: {0: VectorEnv}}, as lerobot-eval expects."""
-        from lerobot_sodp.envs.vector import make_eval_envs
-
-        return make_eval_envs(self, n_envs, use_async_envs)
