@@ -4,6 +4,7 @@ learning curve, each read back from what the collector wrote."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -12,7 +13,13 @@ from stable_baselines3.common.save_util import load_from_pkl
 
 from eval.reproduce_lib.sac_eval import evaluate_sac
 from lerobot_sodp.data.collection.sac import RunSchedule, segment_ends
-from lerobot_sodp.data.collection.sac_backends import load_sac, model_backend
+from lerobot_sodp.data.collection.sac_backends import (
+    XLA_ONE_THREAD,
+    limit_to_one_cpu_thread,
+    load_sac,
+    model_backend,
+    sac_class,
+)
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts import collect as collect_script
 
@@ -139,3 +146,25 @@ def test_a_checkpoint_inside_an_episode_ends_it_as_a_truncation(tmp_path, monkey
     assert not np.array_equal(buffer["observations"][301], sb3.next_observations[300, 0])
     # past learning_starts: one phase at 601 (4 steps from 597) and one at 602 (the 1-step remainder)
     assert json.loads((tmp_path / "reach-v3_sac.json").read_text())["gradient_updates"] == 2
+
+
+def test_only_the_scripts_pin_the_process_to_one_thread(monkeypatch, tmp_path):
+    """Loading a backend leaves torch's thread count and XLA's flags as they were; the collector's console
+    script sets them, before training, for the backend it trains with."""
+    import torch
+
+    for name in ("XLA_FLAGS", "JAX_PLATFORMS"):
+        monkeypatch.delenv(name, raising=False)
+    torch.set_num_threads(2)  # the conftest fixture gives the count back
+    assert sac_class("sb3").__module__.startswith("stable_baselines3")
+    assert sac_class("sbx").__module__.startswith("sbx")
+    assert torch.get_num_threads() == 2 and "XLA_FLAGS" not in os.environ
+    with pytest.raises(ValueError, match="Unknown SAC backend 'tf'"):
+        limit_to_one_cpu_thread("tf")
+    limit_to_one_cpu_thread("sbx")
+    assert os.environ["XLA_FLAGS"] == XLA_ONE_THREAD and os.environ["JAX_PLATFORMS"] == "cpu"
+    assert torch.get_num_threads() == 2  # sbx trains without torch
+
+    collect(monkeypatch, "--env.task=reach-v3", "--sac.backend=sb3", "--sac.steps=50",
+            "--sac.learning_starts=50", f"--output_dir={tmp_path}")  # fmt: skip
+    assert torch.get_num_threads() == 1

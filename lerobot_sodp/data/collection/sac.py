@@ -8,7 +8,9 @@ the final buffer holds every transition exactly once.
 
 Outputs in `out_dir`: `<task>.npz` (flat layout), `<task>_sac.zip` (the model), `<task>_sac.json` (the
 backend, settings and gradient updates of the run), `<task>_curve.json` (with `eval_every`) and optionally
-`<task>_replay_buffer.pkl`.
+`<task>_replay_buffer.pkl`. They land as one set (`staging.land`): staged whole, committed by one rename,
+moved into place with the buffer last; the checkpoints go only after that, and a call that finds a set
+stopped halfway moves the rest first.
 """
 
 from __future__ import annotations
