@@ -8,8 +8,8 @@ collector's network and batch sizes) on full-length episodes. All settings are b
 `--rounds` round-robin rounds of `--steps / --rounds` env steps each, so that a change in what else runs on
 the machine falls on every setting alike. Two rates per setting: env steps per CPU-second of this process
 (the cost on one core, whatever ran beside it) and per wall-clock second; and each one's ratio to
-stable-baselines3 at one update per env step. One thread each (torch.set_num_threads(1); XLA without its
-thread pool).
+stable-baselines3 at one update per env step. One thread each, set as the collector's script sets it
+(`sac_backends.limit_to_one_cpu_thread`: torch's thread count; XLA without its thread pool).
 """
 
 from __future__ import annotations

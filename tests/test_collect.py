@@ -103,7 +103,8 @@ def test_scripted_multi_task_dataset_replays_exactly(tmp_path):
     # Replaying the recorded actions from the recorded seed reproduces the recorded observations and rewards:
     # frames, actions and rewards are aligned exactly as the env produced them.
     env_cfg = MetaworldStateEnvConfig(task="reach-v3,drawer-close-v3", episode_length=60)
-    for ep, (task, seed) in enumerate([("reach-v3", 3), ("reach-v3", 4), ("drawer-close-v3", 1003)]):
+    # episode j of task i resets with seed + i * n_episodes + j
+    for ep, (task, seed) in enumerate([("reach-v3", 3), ("reach-v3", 4), ("drawer-close-v3", 5)]):
         a, b = ds.meta.episodes[ep]["dataset_from_index"], ds.meta.episodes[ep]["dataset_to_index"]
         frames = [ds[i] for i in range(a, b)]
         assert frames[0]["task"] == task
