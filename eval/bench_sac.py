@@ -8,8 +8,8 @@ collector's network and batch sizes) on full-length episodes. All settings are b
 `--rounds` round-robin rounds of `--steps / --rounds` env steps each, so that a change in what else runs on
 the machine falls on every setting alike. Two rates per setting: env steps per CPU-second of this process
 (the cost on one core, whatever ran beside it) and per wall-clock second; and each one's ratio to
-stable-baselines3 at one update per env step. One thread each (torch.set_num_threads(1); XLA without its
-thread pool).
+stable-baselines3 at one update per env step. One thread each, set as the collector's script sets it
+(`sac_backends.limit_to_one_cpu_thread`: torch's thread count; XLA without its thread pool).
 """
 
 from __future__ import annotations
@@ -75,6 +75,10 @@ def main() -> None:
     for setting in SETTINGS:  # a multiple of every train_freq: no setting overshoots its budget
         if chunk % setting.train_freq or args.warmup % setting.train_freq or args.steps % args.rounds:
             raise SystemExit(f"--steps/--rounds and --warmup must be multiples of {setting.train_freq}")
+    from lerobot_sodp.data.collection.sac_backends import limit_to_one_cpu_thread
+
+    for backend in {s.backend for s in SETTINGS}:
+        limit_to_one_cpu_thread(backend)
     models = {
         s: warmed_up_model(args.task, s, args.steps, args.learning_starts, args.warmup) for s in SETTINGS
     }
