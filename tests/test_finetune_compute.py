@@ -11,7 +11,7 @@ from helpers import make_cfg
 from lerobot_sodp import diffusion
 from lerobot_sodp.finetune import objectives as obj
 from lerobot_sodp.finetune.advantages import compute_advantages
-from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir
+from lerobot_sodp.finetune.paths import last_checkpoint_dir
 from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.finetune.precision import has_native_bf16, resolve_precision
 from lerobot_sodp.finetune.rollout import rollout

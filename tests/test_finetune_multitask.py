@@ -12,7 +12,7 @@ from lerobot_sodp.constants import OBS_STATE
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.finetune.advantages import ReturnScaler, TaskReturnScalers, whiten, whiten_per_task
 from lerobot_sodp.finetune.buffers import TargetBuffer, TaskTargetBuffers
-from lerobot_sodp.finetune.checkpoint import FINETUNE_CONFIG
+from lerobot_sodp.finetune.paths import FINETUNE_CONFIG
 from lerobot_sodp.finetune.metrics import read_metrics
 from lerobot_sodp.finetune.run import build_run
 from lerobot_sodp.finetune.tasks import assign_tasks, envs_by_task
@@ -206,7 +206,7 @@ def test_seeding_counts_episodes_per_task_and_waits_for_every_tasks_first_succes
     try:
         phases = [iterate(trainer)["phase"] for _ in range(5)]
         assert phases == ["seed", "seed", "seed", "seed", "train"]
-        assert trainer.counters.seed_episodes == 8
+        assert trainer.counters.local_seed_episodes == 8
         assert trainer.target.sizes()["never@50"] == 0 and trainer.target.sizes()["near@0.5"] > 0
     finally:
         trainer.close()

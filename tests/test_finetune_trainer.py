@@ -71,7 +71,7 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         assert len(trainer.target) == expected
         while seeding_due(trainer):
             iterate(trainer)
-        assert trainer.counters.seed_episodes >= 6
+        assert trainer.counters.local_seed_episodes >= 6
         assert iterate(trainer)["phase"] == "train"
     finally:
         trainer.close()
@@ -385,7 +385,7 @@ def test_seeding_goes_on_until_a_success_or_its_budget(pretrained, tmp_path):
         phases = []
         while seeding_due(trainer):
             phases.append(iterate(trainer)["phase"])
-        assert phases == ["seed"] * 3 and trainer.counters.seed_episodes == 12
+        assert phases == ["seed"] * 3 and trainer.counters.local_seed_episodes == 12
         row = iterate(trainer)
         assert row["phase"] == "train" and row["reg_updates"] == 0 and row["updates"] == 0
     finally:

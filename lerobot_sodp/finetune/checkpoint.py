@@ -28,46 +28,30 @@ import logging
 import os
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import draccus
 import torch
 from lerobot.common.train_utils import get_step_checkpoint_dir, save_training_state
 from lerobot.optim import load_optimizer_state
-from lerobot.utils.constants import (
-    CHECKPOINTS_DIR,
-    LAST_CHECKPOINT_LINK,
-    PRETRAINED_MODEL_DIR,
-    TRAINING_STATE_DIR,
-)
+from lerobot.utils.constants import LAST_CHECKPOINT_LINK
 from lerobot.utils.random_utils import get_rng_state, set_rng_state
 from safetensors.torch import load_file, save_file
 
 from lerobot_sodp.data.writing.staging import remove_stale_staging_in, staging_dir
 from lerobot_sodp.finetune.counters import RunCounters
-
-if TYPE_CHECKING:
-    from lerobot_sodp.finetune.run import FinetuneRun
+from lerobot_sodp.finetune.paths import (
+    CRITIC,
+    FINETUNE_CONFIG,
+    FROZEN_MODEL,
+    METRICS_CSV,
+    checkpoints_dir,
+    last_checkpoint_dir,
+    pretrained_dir,
+    rank_state_file,
+    training_state_dir,
+)
 
 logger = logging.getLogger(__name__)
-
-METRICS_CSV = "metrics.csv"
-LEARNING_CURVE = "learning_curve.png"
-FINETUNE_CONFIG = "finetune_config.json"
-FROZEN_MODEL = "frozen_model.safetensors"
-CRITIC = "critic.safetensors"
-
-
-def rank_state_file(rank: int) -> str:
-    return f"finetune_state_rank{rank}.pt"
-
-
-def last_checkpoint_dir(output_dir: Path) -> Path:
-    return Path(output_dir) / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK
-
-
-def pretrained_dir(checkpoint_dir: Path) -> Path:
-    return Path(checkpoint_dir) / PRETRAINED_MODEL_DIR
 
 
 def resume_point(output_dir: Path, resume: bool) -> Path | None:
@@ -85,7 +69,7 @@ def resume_point(output_dir: Path, resume: bool) -> Path | None:
         if last.exists():
             return last.resolve()
         empty = not out.exists() or not any(out.iterdir())
-        ours = (out / METRICS_CSV).is_file() and not any((out / CHECKPOINTS_DIR).glob("[0-9]*"))
+        ours = (out / METRICS_CSV).is_file() and not any(checkpoints_dir(out).glob("[0-9]*"))
         if not (empty or ours):
             raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
         logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
@@ -161,13 +145,13 @@ def save_checkpoint(
     remove_stale_staging_in(final.parent)  # killed saves of any step (never a whole checkpoint or `last`)
     tmp = staging_dir(final)
     try:
-        pretrained = tmp / PRETRAINED_MODEL_DIR
+        pretrained = pretrained_dir(tmp)
         policy.save_pretrained(pretrained)
         preprocessor.save_pretrained(pretrained)
         postprocessor.save_pretrained(pretrained)
         save_config(cfg, pretrained / FINETUNE_CONFIG)
         save_training_state(tmp, env_steps, optimizers, None, num_processes=len(rank_states))
-        state_dir = tmp / TRAINING_STATE_DIR
+        state_dir = training_state_dir(tmp)
         save_file({k: v.contiguous() for k, v in frozen.state_dict().items()}, state_dir / FROZEN_MODEL)
         if critic is not None:
             save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, state_dir / CRITIC)
@@ -189,7 +173,7 @@ def load_training_state(
     critic,
 ) -> dict:
     """Restore optimizers, frozen copy and critic in place; return this process's saved state."""
-    state_dir = Path(checkpoint_dir) / TRAINING_STATE_DIR
+    state_dir = training_state_dir(checkpoint_dir)
     path = state_dir / rank_state_file(rank)
     if not path.exists():
         raise FileNotFoundError(
@@ -208,59 +192,33 @@ def load_training_state(
     return torch.load(path, weights_only=False)
 
 
-def rank_state(run: FinetuneRun) -> dict:
+def rank_state(counters: RunCounters, target, return_scaler) -> dict:
     """This process's part of a checkpoint: counters, RNG, target buffer, reward scale."""
     return {
-        "counters": run.counters.state_dict(),
+        "counters": counters.state_dict(),
         "rng": get_rng_state(),
-        "target_buffer": run.target.state_dict() if run.target is not None else None,
-        "return_scaler": run.return_scaler.state_dict() if run.return_scaler is not None else None,
+        "target_buffer": target.state_dict() if target is not None else None,
+        "return_scaler": return_scaler.state_dict() if return_scaler is not None else None,
     }
 
 
-def restore_run(run: FinetuneRun, checkpoint_dir: Path) -> None:
-    """Everything `save_run` wrote besides the policy (loaded with the run): optimizers, frozen copy,
-    critic, and this process's counters, buffers and RNG."""
-    state = load_training_state(checkpoint_dir, run.procs.rank, run.optimizers, run.chain.frozen, run.critic)
-    run.counters = RunCounters.from_state_dict(state["counters"])
-    if run.target is not None and state["target_buffer"] is not None:
-        run.target.load_state_dict(state["target_buffer"])
-    if run.return_scaler is not None and state.get("return_scaler") is not None:
-        run.return_scaler.load_state_dict(state["return_scaler"])
+def restore_state(
+    checkpoint_dir: Path,
+    rank: int,
+    optimizers: dict[str, torch.optim.Optimizer],
+    frozen: torch.nn.Module,
+    critic: torch.nn.Module | None,
+    target,
+    return_scaler,
+) -> RunCounters:
+    """Everything a checkpoint holds besides the policy (loaded with the run): optimizers, frozen copy,
+    critic, target buffer and reward scale in place, this process's RNG; returns its counters."""
+    state = load_training_state(checkpoint_dir, rank, optimizers, frozen, critic)
+    counters = RunCounters.from_state_dict(state["counters"])
+    if target is not None and state["target_buffer"] is not None:
+        target.load_state_dict(state["target_buffer"])
+    if return_scaler is not None and state.get("return_scaler") is not None:
+        return_scaler.load_state_dict(state["return_scaler"])
     set_rng_state(state["rng"])
-    logger.info(
-        f"Resumed from {checkpoint_dir} at iteration {run.counters.iteration}, "
-        f"{run.counters.env_steps} env steps"
-    )
-
-
-def save_run(run: FinetuneRun) -> Path | None:
-    """Checkpoint the run at its env step (main process; every process sends its state) and redraw the
-    learning curve; returns the checkpoint folder on the main process."""
-    from lerobot_sodp.finetune.metrics import plot_learning_curve
-
-    when = f"at env step {run.counters.env_steps}"
-    if run.procs.check_weights_agree([*run.planner_params, *run.critic_params], when):
-        logger.info(f"weights identical on {run.procs.world} processes {when}")
-    states = run.procs.gather_objects(rank_state(run))
-    path = None
-    if run.procs.is_main:
-        path = save_checkpoint(
-            run.output_dir,
-            run.counters.env_steps,
-            run.ft.total_env_steps,
-            policy=run.policy,
-            preprocessor=run.preprocessor,
-            postprocessor=run.postprocessor,
-            cfg=run.cfg,
-            optimizers=run.optimizers,
-            frozen=run.chain.frozen,
-            critic=run.critic,
-            rank_states=states,
-        )
-        plot_learning_curve(
-            run.output_dir / METRICS_CSV, run.output_dir / LEARNING_CURVE, title=", ".join(run.tasks)
-        )
-        logger.info(f"Checkpoint {path}")
-    run.procs.barrier()
-    return path
+    logger.info(f"Resumed from {checkpoint_dir} at iteration {counters.iteration}, {counters.env_steps} env steps")
+    return counters

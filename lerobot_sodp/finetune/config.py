@@ -19,7 +19,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_sodp.compat import check_planner_fits_dataset
 from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.envs.base import require_finetune_env
-from lerobot_sodp.finetune.checkpoint import last_checkpoint_dir, pretrained_dir
+from lerobot_sodp.finetune.paths import last_checkpoint_dir, pretrained_dir
 from lerobot_sodp.finetune.policies import policy_kind
 from lerobot_sodp.finetune.precision import PRECISIONS
 from lerobot_sodp.finetune.tasks import assign_tasks

@@ -64,7 +64,7 @@ The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-finetune --po
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
     from lerobot_sodp.finetune import hub
-    from lerobot_sodp.finetune.checkpoint import METRICS_CSV, pretrained_dir
+    from lerobot_sodp.finetune.paths import METRICS_CSV, pretrained_dir
     from lerobot_sodp.finetune.metrics import read_metrics
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
@@ -90,7 +90,7 @@ def env_steps_used(row: dict) -> int:
 def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
     """One line read back from the run folder: env steps used, the last evaluation's success with its
     episode count and standard error, the checkpoint to give lerobot-eval."""
-    from lerobot_sodp.finetune.checkpoint import METRICS_CSV, last_checkpoint_dir
+    from lerobot_sodp.finetune.paths import METRICS_CSV, last_checkpoint_dir
     from lerobot_sodp.finetune.metrics import read_metrics
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
