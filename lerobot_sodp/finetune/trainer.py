@@ -141,7 +141,7 @@ def iterate(run: FinetuneRun) -> dict:
             row["return_scale"] = run.return_scaler.std
     c.env_steps += int(steps)
     if seeding:
-        c.seed_episodes += len(episodes)
+        c.local_seed_episodes += len(episodes)
         c.seed_env_steps += int(steps)
     else:
         c.train_iterations += 1
@@ -172,7 +172,7 @@ def seeding_due(run: FinetuneRun) -> bool:
     if run.target is None or ft.n_init_episodes == 0:
         return False
     n_tasks = len(run.tasks)
-    episodes = procs.sum(run.counters.seed_episodes)
+    episodes = procs.sum(run.counters.local_seed_episodes)
     if episodes < ft.n_init_episodes * n_tasks:
         return True
     sizes = run.target.sizes()
