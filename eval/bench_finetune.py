@@ -32,10 +32,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def measure(trainer, args) -> tuple[float, float, float, float, int]:
     """One raw measurement then `args.iterations` fine-tune iterations on the same envs:
     (raw steps/s, fine-tune steps/s, rollout s, update s, fine-tune env steps)."""
-    from lerobot_sodp.finetune.advantages import compute_advantages
-    from lerobot_sodp.finetune.rollout import rollout
-    from lerobot_sodp.finetune.trainer import update_threads
-    from lerobot_sodp.finetune.update import update
+    from lerobot_sodp.finetune.trainer import compute_advantages, rollout, update_step, update_threads
 
     envs = trainer.train_env
     chunk_shape = envs.single_action_space.shape
@@ -63,9 +60,9 @@ def measure(trainer, args) -> tuple[float, float, float, float, int]:
         t0 = time.perf_counter()
         rollout(trainer)
         t1 = time.perf_counter()
-        adv, ret, _ = compute_advantages(trainer, trainer.storage)
+        adv, ret, _ = compute_advantages(trainer)
         with update_threads(args.update_threads):
-            update(trainer, trainer.storage, adv, ret)
+            update_step(trainer, adv, ret)
         t_upd += time.perf_counter() - t1
         t_roll += t1 - t0
         steps += int(trainer.storage.env_steps.sum())

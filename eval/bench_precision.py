@@ -24,8 +24,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 def one_rollout(policy_path: str, task: str, n_envs: int, precision: str, out: Path):
     """A fine-tuner at `precision`, one rollout, and every pair of it: (trainer, pairs)."""
-    from lerobot_sodp.finetune.rollout import rollout
     from lerobot_sodp.finetune.storage import RolloutPairs
+    from lerobot_sodp.finetune.trainer import rollout
 
     trainer = make_finetuner(policy_path, task, out, n_envs=n_envs, n_init_episodes=0, eval_freq=-1,
                              precision=precision)  # fmt: skip
@@ -48,7 +48,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         fp32, pairs, old = one_rollout(args.policy_path, args.task, args.n_envs, "fp32", Path(tmp) / "a")
         bf16, _, _ = one_rollout(args.policy_path, args.task, args.n_envs, "bf16", Path(tmp) / "b")
-    scale, clip = fp32.log_prob_scale, fp32.clip_eps
+    scale, clip = fp32.learner.log_prob_scale, fp32.learner.clip_eps
     with torch.no_grad():
         err = (bf16.chain.pair_log_probs(*pairs) - fp32.chain.pair_log_probs(*pairs)).abs() * scale
         obs, x_t, x_next, k = pairs

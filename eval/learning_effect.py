@@ -29,7 +29,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 def pretrained_success(policy_path: Path, task: str, n_episodes: int, seed: int) -> float:
     """The fine-tuner's own deterministic evaluation of the pre-trained planner on `task`."""
-    from lerobot_sodp.finetune.evaluation import evaluate
+    from lerobot_sodp.finetune.trainer import evaluate
 
     with tempfile.TemporaryDirectory() as tmp:
         trainer = make_finetuner(policy_path, task, Path(tmp) / "probe", seed=seed, n_envs=2, reg="none",

@@ -146,7 +146,7 @@ def make_finetuner(policy_path: str | Path, task: str, output_dir: Path, *, devi
     import lerobot_sodp  # noqa: F401 (registers the sodp policy type)
     from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
     from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
-    from lerobot_sodp.finetune.run import build_run
+    from lerobot_sodp.scripts.finetune import start_run
 
     policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=[f"--device={device}"])
     policy.pretrained_path = Path(policy_path)
@@ -157,4 +157,4 @@ def make_finetuner(policy_path: str | Path, task: str, output_dir: Path, *, devi
         output_dir=output_dir,
         **({} if seed is None else {"seed": seed}),
     )
-    return build_run(cfg)
+    return start_run(cfg)

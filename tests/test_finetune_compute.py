@@ -10,15 +10,13 @@ from helpers import make_cfg
 
 from lerobot_sodp import diffusion
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.advantages import compute_advantages
-from lerobot_sodp.finetune.paths import last_checkpoint_dir
 from lerobot_sodp.finetune.metrics import read_metrics
+from lerobot_sodp.finetune.paths import last_checkpoint_dir
 from lerobot_sodp.finetune.precision import has_native_bf16, resolve_precision
-from lerobot_sodp.finetune.rollout import rollout
-from lerobot_sodp.finetune.run import FinetuneRun, build_run
+from lerobot_sodp.finetune.run import FinetuneRun
 from lerobot_sodp.finetune.storage import RolloutPairs
-from lerobot_sodp.finetune.trainer import train
-from lerobot_sodp.finetune.update import update
+from lerobot_sodp.finetune.trainer import compute_advantages, rollout, train, update_step
+from lerobot_sodp.scripts.finetune import start_run
 
 # bf16 against fp32 on the same pairs: bounds on the per-dimension log-ratio error, above what the real
 # planner measured (docs/benchmarks.md, "Fine-tune precision", where it is set against each step's clip
@@ -41,25 +39,26 @@ def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretra
     cfg = make_cfg(
         pretrained, tmp_path / "run", reg="none", clip_eps=0.05, clip_eps_base=0.01, precision="fp32"
     )
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         rollout(trainer)
         obs, chains, old, chunk, k, pair_obs, x_t, x_next = _all_pairs(trainer)
         adv = torch.randn(old.shape[0])
+        learner = trainer.learner
         with torch.no_grad():  # a moved policy, so that some ratios are clipped and the check has teeth
             for p in trainer.policy.model.parameters():
                 p.add_(0.02 * torch.randn_like(p))
         losses, grads = {}, {}
         for layout in ("per_step", "pairs"):
-            trainer.optimizers["planner"].zero_grad(set_to_none=True)
+            trainer.learner.optimizers["planner"].zero_grad(set_to_none=True)
             if layout == "per_step":
                 new = trainer.chain.log_probs(obs, chains)  # one denoiser call per step
-                loss, stats = obj.ppo_loss(new, old, adv, trainer.clip_eps, trainer.log_prob_scale,
-                                           step_weights=trainer.step_weights)  # fmt: skip
+                loss, stats = obj.ppo_loss(new, old, adv, learner.clip_eps, learner.log_prob_scale,
+                                           step_weights=learner.step_weights)  # fmt: skip
             else:
                 new = trainer.chain.pair_log_probs(pair_obs, x_t, x_next, k)  # one call for all pairs
-                loss, stats = obj.ppo_loss(new, old[chunk, k], adv[chunk] * trainer.step_weights[k],
-                                           trainer.clip_eps[k], trainer.log_prob_scale)  # fmt: skip
+                loss, stats = obj.ppo_loss(new, old[chunk, k], adv[chunk] * learner.step_weights[k],
+                                           learner.clip_eps[k], learner.log_prob_scale)  # fmt: skip
             loss.backward()
             losses[layout] = (loss.item(), stats["clipfrac"])
             grads[layout] = torch.cat([p.grad.flatten() for p in trainer.policy.model.parameters()])
@@ -74,11 +73,11 @@ def test_pair_minibatches_give_the_loss_and_gradient_of_the_per_step_loop(pretra
 def test_minibatch_size_counts_pairs(pretrained, tmp_path):
     steps = {}
     for size in (8, 40):
-        trainer = build_run(make_cfg(pretrained, tmp_path / f"m{size}", reg="none", minibatch_size=size))
+        trainer = start_run(make_cfg(pretrained, tmp_path / f"m{size}", reg="none", minibatch_size=size))
         try:
             rollout(trainer)
-            adv, ret, _ = compute_advantages(trainer, trainer.storage)
-            steps[size] = update(trainer, trainer.storage, adv, ret)["updates"]
+            adv, ret, _ = compute_advantages(trainer)
+            steps[size] = update_step(trainer, adv, ret)["updates"]
             pairs = trainer.storage.log_probs.numel()
         finally:
             trainer.close()
@@ -87,7 +86,7 @@ def test_minibatch_size_counts_pairs(pretrained, tmp_path):
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, precision):
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="bc", precision=precision))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", reg="bc", precision=precision))
     seen = set()
     hook = trainer.policy.model.denoiser.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
     try:
@@ -97,14 +96,14 @@ def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, p
             trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
         )
         rollout_dtypes, seen = set(seen), set()
-        adv, ret, _ = compute_advantages(trainer, st)
-        update(trainer, st, adv, ret)
+        adv, ret, _ = compute_advantages(trainer)
+        update_step(trainer, adv, ret)
         expected = {torch.bfloat16 if precision == "bf16" else torch.float32}
         assert seen == expected  # PPO and BC alike
         assert rollout_dtypes == {torch.float32}  # the sampler runs fp32 whatever the update's precision
         # the master weights, the optimizer state and the stored log-probs stay fp32
-        assert all(p.dtype == torch.float32 for p in trainer.planner_params)
-        state = trainer.optimizers["planner"].state_dict()["state"]
+        assert all(p.dtype == torch.float32 for p in trainer.learner.planner_params)
+        state = trainer.learner.optimizers["planner"].state_dict()["state"]
         assert state and all(s["exp_avg"].dtype == torch.float32 for s in state.values())
         assert st.log_probs.dtype == torch.float32
     finally:
@@ -115,7 +114,7 @@ def test_precision_sets_the_denoiser_dtype_of_the_update(pretrained, tmp_path, p
 def test_bf16_log_ratios_stay_within_the_measured_error_of_fp32(pretrained, tmp_path):
     runs = {}
     for precision in ("fp32", "bf16"):
-        trainer = build_run(make_cfg(pretrained, tmp_path / precision, reg="none", precision=precision))
+        trainer = start_run(make_cfg(pretrained, tmp_path / precision, reg="none", precision=precision))
         try:
             torch.manual_seed(3)
             rollout(trainer)
@@ -127,16 +126,17 @@ def test_bf16_log_ratios_stay_within_the_measured_error_of_fp32(pretrained, tmp_
     with torch.no_grad():  # the same fp32-sampled pairs under both precisions
         lp32 = fp32.chain.pair_log_probs(pair_obs, x_t, x_next, k)
         lp16 = bf16.chain.pair_log_probs(pair_obs, x_t, x_next, k)
-    err = (lp16 - lp32).abs() * fp32.log_prob_scale
+    err = (lp16 - lp32).abs() * fp32.learner.log_prob_scale
     assert 0 < err.max() <= BF16_LOG_RATIO_MAX and err.mean() <= BF16_LOG_RATIO_MEAN
-    assert err.max() < fp32.clip_eps.min() / 2  # small against the one clip range (0.05) of these toy runs
+    # small against the one clip range (0.05) of these toy runs
+    assert err.max() < fp32.learner.clip_eps.min() / 2
     # the fp32 rollout's old log-probs against a bf16 update in another minibatch layout: the first epoch's
     # ratios start at 1 within the same error
     perm = torch.randperm(len(k))[:37]
     with torch.no_grad():
         sub_obs = {key: v[perm] for key, v in pair_obs.items()}
         new = bf16.chain.pair_log_probs(sub_obs, x_t[perm], x_next[perm], k[perm])
-    ratio = ((new - old32[chunk[perm], k[perm]]) * bf16.log_prob_scale).exp()
+    ratio = ((new - old32[chunk[perm], k[perm]]) * bf16.learner.log_prob_scale).exp()
     assert torch.allclose(ratio, torch.ones_like(ratio), atol=math.exp(BF16_LOG_RATIO_MAX) - 1)
     assert not torch.allclose(ratio, torch.ones_like(ratio), atol=1e-6)  # bf16 did change the rounding
 
@@ -152,7 +152,7 @@ def test_precision_auto_follows_the_hardware():
 def test_the_fine_tuner_flushes_denormals(pretrained, tmp_path):
     tiny = torch.tensor([1e-40], dtype=torch.float32)  # a subnormal fp32 number
     assert (tiny * 1.0).item() != 0.0  # kept before the run (the conftest fixture resets the flag)
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run"))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run"))
     try:
         assert (tiny * 1.0).item() == 0.0
     finally:
@@ -162,12 +162,12 @@ def test_the_fine_tuner_flushes_denormals(pretrained, tmp_path):
 def test_target_kl_stops_the_update_at_the_first_minibatch_beyond_it(pretrained, tmp_path):
     rows = {}
     for target_kl in (None, 1e-6):
-        trainer = build_run(make_cfg(pretrained, tmp_path / f"kl{target_kl}", reg="none", lr=3e-2,
+        trainer = start_run(make_cfg(pretrained, tmp_path / f"kl{target_kl}", reg="none", lr=3e-2,
                                      update_epochs=4, target_kl=target_kl))  # fmt: skip
         try:
             rollout(trainer)
-            adv, ret, _ = compute_advantages(trainer, trainer.storage)
-            rows[target_kl] = update(trainer, trainer.storage, adv, ret)
+            adv, ret, _ = compute_advantages(trainer)
+            rows[target_kl] = update_step(trainer, adv, ret)
             planned = 4 * math.ceil(trainer.storage.log_probs.numel() / 16)
         finally:
             trainer.close()
@@ -181,7 +181,7 @@ def test_ddim_steps_sets_the_chain_length_the_log_and_the_saved_planner(pretrain
     for ddim, states in ((3, 4), (None, 11)):  # None: the planner's own 10 steps
         out = tmp_path / f"d{ddim}"
         with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune"):
-            trainer = build_run(make_cfg(pretrained, out, reg="none", ddim_steps=ddim, total_env_steps=16,
+            trainer = start_run(make_cfg(pretrained, out, reg="none", ddim_steps=ddim, total_env_steps=16,
                                          eval_freq=0, n_eval_episodes=1))  # fmt: skip
         try:
             assert trainer.chain.num_steps == states - 1 and len(trainer.chain.ft_indices) == states - 1
@@ -201,7 +201,7 @@ def test_noise_clip_bounds_every_sampled_step(pretrained, tmp_path):
     shares = {}
     for clip in (None, 0.5):
         # fp32: the mean recomputed here is then exactly the sampler's
-        trainer = build_run(
+        trainer = start_run(
             make_cfg(pretrained, tmp_path / f"c{clip}", reg="none", noise_clip=clip, precision="fp32")
         )
         try:
@@ -229,12 +229,12 @@ def test_logprob_min_floors_each_dimension(pretrained, tmp_path):
     assert floored.item() == pytest.approx(-0.5 * math.log(2 * math.pi) - 2.0)
     stored = {}
     for floor in (None, -0.5):  # -0.5 binds on most dims of the toy planner's steps
-        trainer = build_run(make_cfg(pretrained, tmp_path / f"f{floor}", reg="none", logprob_min=floor))
+        trainer = start_run(make_cfg(pretrained, tmp_path / f"f{floor}", reg="none", logprob_min=floor))
         try:
             torch.manual_seed(0)
             rollout(trainer)
             st = trainer.storage
-            stored[floor] = (st.log_probs.clone(), st.chains.clone(), 1 / trainer.log_prob_scale)
+            stored[floor] = (st.log_probs.clone(), st.chains.clone(), 1 / trainer.learner.log_prob_scale)
         finally:
             trainer.close()
     (free, chains, dims), (bounded, same_chains, _) = stored[None], stored[-0.5]
@@ -250,15 +250,16 @@ def test_seeding_counts_inside_the_budget_and_fits_the_critic(pretrained, tmp_pa
         out = tmp_path / reg
         cfg = make_cfg(pretrained, out, reg=reg, n_envs=4, n_init_episodes=2, max_init_episodes=100,
                        total_env_steps=64, env_kwargs={"success_distance": 0.0})  # fmt: skip
-        trainer = build_run(cfg)
+        trainer = start_run(cfg)
         try:
-            critic = [p.detach().clone() for p in trainer.critic_params]
-            planner = [p.detach().clone() for p in trainer.planner_params]
+            critic = [p.detach().clone() for p in trainer.learner.critic_params]
+            planner = [p.detach().clone() for p in trainer.learner.planner_params]
             train(trainer)
             finals[reg] = trainer.counters
             if reg == "bc":  # seeding only, yet the critic learned from those rollouts
-                assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.critic_params, strict=True))
-                assert all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
+                learner = trainer.learner
+                assert not all(torch.equal(a, b) for a, b in zip(critic, learner.critic_params, strict=True))
+                assert all(torch.equal(a, b) for a, b in zip(planner, learner.planner_params, strict=True))
         finally:
             trainer.close()
         rows = read_metrics(out / "metrics.csv")
@@ -299,7 +300,7 @@ def test_the_final_evaluation_runs_final_eval_episodes_and_says_so(pretrained, t
     out = tmp_path / "run"
     cfg = make_cfg(pretrained, out, reg="none", total_env_steps=64, eval_freq=1, n_eval_episodes=1,
                    final_eval_episodes=3)  # fmt: skip
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune"):
             train(trainer)

@@ -28,6 +28,7 @@ from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.constants import ACTION, NEXT_REWARD, OBS_ENV_STATE, OBS_STATE
 from lerobot_sodp.envs.vector import make_eval_envs
 from lerobot_sodp.finetune.chain import ChainSampler, FineTunedChain
+from lerobot_sodp.finetune.checkpoint import check_start
 from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
 from lerobot_sodp.finetune.lerobot_diffusion import DiffusionDenoiser
 from lerobot_sodp.finetune.metrics import read_metrics
@@ -299,14 +300,17 @@ def diffusion_cfg(ckpt: Path, out: Path, total: int, resume: bool = False, **ove
 def test_resume_of_a_diffusion_finetune_gives_the_uninterrupted_runs_metrics(tmp_path):
     """Optimizers, critic, frozen copy, target buffer and RNG come back: the resumed run's rows are the
     uninterrupted run's."""
-    from lerobot_sodp.finetune.trainer import finetune
+    from lerobot_sodp.scripts.finetune import finetune
+
+    def run(cfg):  # as the console script runs it (its config judged first)
+        finetune(cfg, check_start(cfg))
 
     ckpt = save_tiny_checkpoint(tmp_path / "pretrained")
-    finetune(diffusion_cfg(ckpt, tmp_path / "full", 128))
+    run(diffusion_cfg(ckpt, tmp_path / "full", 128))
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
     stop_at = int(rows[1]["env_steps"])  # stop after the first fine-tune iteration
-    finetune(diffusion_cfg(ckpt, tmp_path / "part", stop_at))
-    finetune(diffusion_cfg(ckpt, tmp_path / "part", 128, resume=True))
+    run(diffusion_cfg(ckpt, tmp_path / "part", stop_at))
+    run(diffusion_cfg(ckpt, tmp_path / "part", 128, resume=True))
     rows_b = read_metrics(tmp_path / "part" / "metrics.csv")
     assert [r["phase"] for r in rows] == ["seed", "train", "train", "train"]
     assert len(rows_b) == len(rows) and float(rows[-1]["loss_ppo"]) != 0.0
@@ -334,13 +338,13 @@ def test_finetune_chain_options_reach_a_diffusion_policys_sampler(tmp_path):
     kind = policy_kind(policy_cfg)
     assert kind.chain_settings(policy_cfg, FinetuneConfig()) == (1.0, 0.1)
     assert kind.chain_settings(policy_cfg, FinetuneConfig(chain_eta=0.5, chain_min_std=0.2)) == (0.5, 0.2)
-    from lerobot_sodp.finetune.run import build_run
+    from lerobot_sodp.scripts.finetune import start_run
 
-    run = build_run(diffusion_cfg(ckpt, tmp_path / "run", 32, chain_eta=0.5, chain_min_std=0.2))
+    run = start_run(diffusion_cfg(ckpt, tmp_path / "run", 32, chain_eta=0.5, chain_min_std=0.2))
     try:
         assert (run.chain.sampler.eta, run.chain.sampler.min_std) == (0.5, 0.2)
         assert run.chain.sampler.executed == slice(N_OBS - 1, N_OBS - 1 + N_ACTION)
-        assert run.parts.observation_keys == [OBS_STATE, OBS_ENV_STATE] == run.critic_keys
+        assert run.parts.observation_keys == [OBS_STATE, OBS_ENV_STATE] == run.learner.critic_keys
     finally:
         run.close()
 

@@ -11,8 +11,9 @@ from lerobot.scripts.lerobot_eval import eval_policy
 
 from eval.eval_noise import in_loop_noise
 from lerobot_sodp.envs.vector import make_eval_envs
-from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET, evaluate
-from lerobot_sodp.finetune.run import build_run
+from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
+from lerobot_sodp.finetune.trainer import evaluate
+from lerobot_sodp.scripts.finetune import start_run
 
 
 def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pretrained, tmp_path):
@@ -22,7 +23,7 @@ def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pr
         pretrained, tmp_path / "run", n_envs=4, n_eval_episodes=8, n_eval_envs=4,
         env_kwargs={"success_distance": 0.0},
     )  # fmt: skip
-    run = build_run(cfg)
+    run = start_run(cfg)
     try:
         in_loop = evaluate(run)
         policy, n_envs, seed = run.policy, 4, cfg.seed + EVAL_SEED_OFFSET

@@ -12,11 +12,11 @@ from lerobot_sodp.constants import OBS_STATE
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.finetune.advantages import ReturnScaler, TaskReturnScalers, whiten, whiten_per_task
 from lerobot_sodp.finetune.buffers import TargetBuffer, TaskTargetBuffers
-from lerobot_sodp.finetune.paths import FINETUNE_CONFIG
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.run import build_run
+from lerobot_sodp.finetune.paths import FINETUNE_CONFIG
 from lerobot_sodp.finetune.tasks import assign_tasks, envs_by_task
 from lerobot_sodp.finetune.trainer import iterate, train
+from lerobot_sodp.scripts.finetune import start_run
 
 TWO_TOY_TASKS = "near@0.5,far@-0.5"
 
@@ -126,7 +126,7 @@ def test_two_task_finetune_runs_each_task_on_its_envs_and_logs_per_task(pretrain
         n_eval_episodes=2,
         env_kwargs={"task": TWO_TOY_TASKS, "success_distance": 1.2},
     )
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         assert trainer.env_tasks == ["near@0.5", "far@-0.5", "near@0.5", "far@-0.5"]
         (group,) = trainer.train_env.groups  # sync envs: the env objects are here
@@ -162,7 +162,7 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
         env_kwargs={"task": TWO_TOY_TASKS, "success_distance": 1.2},
     )
     # two seeding iterations, then three of fine-tuning: the resumed run has two of its own after the first
-    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=160, **common))
+    full = start_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=160, **common))
     try:
         train(full)
     finally:
@@ -170,14 +170,14 @@ def test_two_task_resume_restores_the_per_task_state(pretrained, tmp_path):
     rows = read_metrics(tmp_path / "full" / "metrics.csv")
     stop_at = int([r for r in rows if r["phase"] == "train"][0]["env_steps"])
     assert [r["phase"] for r in rows].count("train") == 3 and int(rows[-1]["env_steps"]) > stop_at
-    part = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
+    part = start_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
     try:
         train(part)
         sizes = part.target.sizes()
         stds = {t: s.std for t, s in part.return_scaler.scalers.items()}
     finally:
         part.close()
-    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=160, resume=True, **common))
+    resumed = start_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=160, resume=True, **common))
     try:
         assert resumed.target.sizes() == sizes
         assert {t: s.std for t, s in resumed.return_scaler.scalers.items()} == stds
@@ -202,7 +202,7 @@ def test_seeding_counts_episodes_per_task_and_waits_for_every_tasks_first_succes
         max_init_episodes=4,
         env_kwargs={"task": "near@0.5,never@50", "success_distance": 1.2},
     )
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         phases = [iterate(trainer)["phase"] for _ in range(5)]
         assert phases == ["seed", "seed", "seed", "seed", "train"]
@@ -225,7 +225,7 @@ def test_multi_task_config_is_refused_when_a_task_would_get_no_env(pretrained, t
 def test_two_task_metaworld_checkpoint_is_scored_on_both_tasks_by_lerobot_eval(pretrained, tmp_path):
     cfg = make_cfg(pretrained, tmp_path / "ft", n_envs=2, total_env_steps=60, eval_freq=-1)
     cfg.env = MetaworldStateEnvConfig(task="reach-v3,drawer-close-v3", episode_length=30)
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         assert trainer.env_tasks == ["reach-v3", "drawer-close-v3"]
         (group,) = trainer.train_env.groups

@@ -3,6 +3,7 @@ the option's value implies, so an option the code ignored would fail it (toy env
 checkpoint)."""
 
 import contextlib
+import logging
 import math
 
 import pytest
@@ -11,17 +12,24 @@ from helpers import HUNG_WORKER_S, make_cfg
 from torch import nn
 
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.advantages import compute_advantages, critic_values
-from lerobot_sodp.finetune.evaluation import evaluate
-from lerobot_sodp.finetune.rollout import rollout
-from lerobot_sodp.finetune.run import FinetuneRun, build_run
-from lerobot_sodp.finetune.trainer import add_successes, iterate
-from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss, update
+from lerobot_sodp.finetune.advantages import critic_values
+from lerobot_sodp.finetune.run import FinetuneRun
+from lerobot_sodp.finetune.trainer import (
+    add_successes,
+    compute_advantages,
+    evaluate,
+    iterate,
+    regulariser_data,
+    rollout,
+    update_step,
+)
+from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss
+from lerobot_sodp.scripts.finetune import start_run
 
 
 @contextlib.contextmanager
 def finetuner(pretrained, out, **ft):
-    trainer = build_run(make_cfg(pretrained, out, **ft))
+    trainer = start_run(make_cfg(pretrained, out, **ft))
     try:
         yield trainer
     finally:
@@ -40,13 +48,14 @@ def _norm(params) -> float:
 
 def _env0_losses(trainer: FinetuneRun) -> tuple[torch.Tensor, torch.Tensor]:
     """The PPO loss and the critic's loss on env 0's chunks of the last rollout, as the update forms them."""
-    adv, ret, _ = compute_advantages(trainer, trainer.storage)
+    adv, ret, _ = compute_advantages(trainer)
     st = trainer.storage
     obs = {k: v[:, 0] for k, v in st.obs.items()}
     new = trainer.chain.log_probs(obs, st.chains[:, 0])
-    ppo, _ = obj.ppo_loss(new, st.log_probs[:, 0], adv[:, 0], trainer.clip_eps, trainer.log_prob_scale)
+    learner = trainer.learner
+    ppo, _ = obj.ppo_loss(new, st.log_probs[:, 0], adv[:, 0], learner.clip_eps, learner.log_prob_scale)
     feats = obj.StateCritic.features(obs, trainer.policy.config.state_input_keys)
-    return ppo, (trainer.critic(feats) - ret[:, 0]).pow(2).mean()
+    return ppo, (trainer.learner.critic(feats) - ret[:, 0]).pow(2).mean()
 
 
 def _next_state_values(trainer: FinetuneRun, values: torch.Tensor) -> torch.Tensor:
@@ -54,23 +63,47 @@ def _next_state_values(trainer: FinetuneRun, values: torch.Tensor) -> torch.Tens
     it, V(its last window) after the last chunk."""
     st = trainer.storage
     assert st.truncated[-1].all() and not st.truncated[:-1].any() and not st.terminated.any()
-    return torch.cat([values[1:], critic_values(trainer, st.final_obs)[-1:]])
+    critic, keys = trainer.learner.critic, trainer.learner.critic_keys
+    final = critic_values(critic, keys, trainer.obs_shapes, trainer.device, st.final_obs)
+    return torch.cat([values[1:], final[-1:]])
 
 
-def test_bc_weight_weighs_the_regulariser_in_the_planner_loss(pretrained, tmp_path):
-    """The planner's loss (the one back-propagated, logged as loss_total) is L_ppo + bc_weight * L_reg."""
+def test_reg_weight_weighs_the_regulariser_in_the_planner_loss(pretrained, tmp_path):
+    """The planner's loss (the one back-propagated, logged as loss_total) is L_ppo + reg_weight * L_reg."""
     for weight in (0.25, 4.0):
-        with finetuner(pretrained, tmp_path / f"w{weight}", reg="bc", bc_weight=weight, update_epochs=1,
+        with finetuner(pretrained, tmp_path / f"w{weight}", reg="bc", reg_weight=weight, update_epochs=1,
                        precision="fp32") as trainer:  # fmt: skip
             rollout(trainer)
             _fill_target(trainer)
-            adv, ret, _ = compute_advantages(trainer, trainer.storage)
-            stats = update(trainer, trainer.storage, adv, ret)
+            adv, ret, _ = compute_advantages(trainer)
+            stats = update_step(trainer, adv, ret)
         assert stats["reg_updates"] > 0 and stats["loss_reg"] > 0
         expected = stats["loss_ppo"] + weight * stats["loss_reg"]
         assert stats["loss_total"] == pytest.approx(expected, rel=1e-5, abs=1e-7)
         # with the weight ignored the total would be L_ppo + L_reg, well outside that tolerance
         assert abs(stats["loss_total"] - (stats["loss_ppo"] + stats["loss_reg"])) > 0.1 * stats["loss_reg"]
+
+
+def test_bc_weight_is_a_deprecated_alias_of_reg_weight(caplog):
+    """`--finetune.bc_weight` (a config written before the rename) still sets the weight, with a warning;
+    the parsed config then holds reg_weight alone, and a bc_weight that contradicts reg_weight is refused."""
+    import draccus
+
+    from lerobot_sodp.finetune.checkpoint import config_record
+    from lerobot_sodp.finetune.config import FinetuneConfig
+
+    with caplog.at_level(logging.WARNING, logger="lerobot_sodp.finetune.config"):
+        old = draccus.parse(FinetuneConfig, args=["--bc_weight=0.3"])
+    assert old.reg_weight == draccus.parse(FinetuneConfig, args=["--reg_weight=0.3"]).reg_weight == 0.3
+    assert old.bc_weight is None and config_record(old)["reg_weight"] == 0.3
+    assert "--finetune.bc_weight is deprecated" in caplog.text and "reg_weight=0.3" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="lerobot_sodp.finetune.config"):
+        FinetuneConfig(reg_weight=0.3)
+        FinetuneConfig(reg_weight=0.3, bc_weight=0.3)  # the same value twice: no conflict
+    assert caplog.text.count("deprecated") == 1
+    with pytest.raises(ValueError, match="bc_weight=0.3 and --finetune.reg_weight=0.5 disagree"):
+        FinetuneConfig(reg_weight=0.5, bc_weight=0.3)
 
 
 def test_logprob_reduction_takes_the_ratio_over_the_mean_or_the_sum_of_the_dims(pretrained, tmp_path):
@@ -85,8 +118,8 @@ def test_logprob_reduction_takes_the_ratio_over_the_mean_or_the_sum_of_the_dims(
             with torch.no_grad():
                 for p in trainer.policy.model.parameters():
                     p.add_(0.02 * torch.randn_like(p))
-            adv, ret, _ = compute_advantages(trainer, trainer.storage)
-            stats = update(trainer, trainer.storage, adv, ret)  # one minibatch: its ratios are pre-step
+            adv, ret, _ = compute_advantages(trainer)
+            stats = update_step(trainer, adv, ret)  # one minibatch: its ratios are pre-step
             runs[reduction] = (stats, trainer.chain.log_prob_dims, trainer.storage.chains.clone())
     (mean, dims, chains), (summed, _, same_chains) = runs["mean"], runs["sum"]
     assert torch.equal(chains, same_chains) and dims == 16  # the executed 4 steps x 4 action dims
@@ -105,7 +138,8 @@ def test_reg_batch_size_is_the_chunks_of_a_bc_batch(pretrained, tmp_path, reg_ba
         seen = []
         hook = trainer.policy.model.denoiser.register_forward_hook(lambda _m, args, _o: seen.append(args[0]))
         try:
-            loss = regulariser_loss(trainer, None)
+            data = regulariser_data(trainer)
+            loss = regulariser_loss(trainer.ft.reg, trainer.chain, data, None, trainer.device)
         finally:
             hook.remove()
     assert loss.item() > 0
@@ -119,7 +153,8 @@ def test_target_size_caps_the_target_buffer_at_its_newest_pairs(pretrained, tmp_
             rollout(trainer)
             st = trainer.storage
             st.chunk_success[:] = True
-            add_successes(trainer, st)  # env by env: env 3's episode is the last one added
+            # env by env: env 3's episode is the last one added
+            add_successes(trainer.target, trainer.env_tasks, st, trainer.ft.target_until_success)
             buffer = trainer.target.buffers["toy"]
             assert buffer.capacity == size and len(trainer.target) == min(size, 8)
             if size == 3:
@@ -153,8 +188,9 @@ def test_max_grad_norm_clips_the_planner_and_the_critic_gradients(pretrained, tm
         with finetuner(pretrained, tmp_path / f"n{max_norm}", max_grad_norm=max_norm,
                        precision="fp32") as trainer:  # fmt: skip
             rollout(trainer)
-            norms = apply_gradients(trainer, *_env0_losses(trainer))
-            for name, params in (("planner", trainer.planner_params), ("critic", trainer.critic_params)):
+            norms = apply_gradients(trainer.learner, *_env0_losses(trainer), trainer.ft.max_grad_norm)
+            learner = trainer.learner
+            for name, params in (("planner", learner.planner_params), ("critic", learner.critic_params)):
                 assert norms[f"{name}_grad_norm"] > 2 * max_norm  # the clip binds
                 assert _norm(params) == pytest.approx(max_norm, rel=1e-3)
 
@@ -193,13 +229,14 @@ def test_critic_lr_is_the_step_of_the_critic_optimizer(pretrained, tmp_path):
     critic_lr, while the planner keeps lr."""
     for critic_lr in (3e-3, 3e-2):
         with finetuner(pretrained, tmp_path / f"lr{critic_lr}", reg="none", critic_lr=critic_lr) as trainer:
-            assert [g["lr"] for g in trainer.optimizers["critic"].param_groups] == [critic_lr]
-            assert [g["lr"] for g in trainer.optimizers["planner"].param_groups] == [1e-4]
+            assert [g["lr"] for g in trainer.learner.optimizers["critic"].param_groups] == [critic_lr]
+            assert [g["lr"] for g in trainer.learner.optimizers["planner"].param_groups] == [1e-4]
             rollout(trainer)
-            before = [p.detach().clone() for p in trainer.critic_params]
+            before = [p.detach().clone() for p in trainer.learner.critic_params]
             _, critic_loss = _env0_losses(trainer)
-            assert apply_gradients(trainer, None, critic_loss) is not None
-            moves = torch.cat([(p - b).abs().flatten() for p, b in zip(trainer.critic_params, before)])
+            assert apply_gradients(trainer.learner, None, critic_loss, trainer.ft.max_grad_norm) is not None
+            params = trainer.learner.critic_params
+            moves = torch.cat([(p - b).abs().flatten() for p, b in zip(params, before)])
         assert moves.max().item() == pytest.approx(critic_lr, rel=1e-3)
         assert moves.max().item() <= critic_lr * (1 + 1e-5)
 
@@ -208,16 +245,16 @@ def test_critic_hidden_dim_is_the_width_of_the_critic(pretrained, tmp_path):
     """Three hidden layers of critic_hidden_dim units over the flattened state window, then one value."""
     for hidden in (8, 24):
         with finetuner(pretrained, tmp_path / f"h{hidden}", reg="none", critic_hidden_dim=hidden) as trainer:
-            linears = [m for m in trainer.critic.modules() if isinstance(m, nn.Linear)]
+            linears = [m for m in trainer.learner.critic.modules() if isinstance(m, nn.Linear)]
             in_dim = trainer.policy.config.n_obs_steps * 39
             assert [(m.in_features, m.out_features) for m in linears] == [
                 (in_dim, hidden), (hidden, hidden), (hidden, hidden), (hidden, 1)
             ]  # fmt: skip
-            assert sum(p.numel() for p in trainer.optimizers["critic"].param_groups[0]["params"]) == sum(
-                p.numel() for p in trainer.critic.parameters()
-            )
+            stepped = trainer.learner.optimizers["critic"].param_groups[0]["params"]
+            owned = trainer.learner.critic.parameters()
+            assert sum(p.numel() for p in stepped) == sum(p.numel() for p in owned)
             rollout(trainer)
-            _, _, values = compute_advantages(trainer, trainer.storage)
+            _, _, values = compute_advantages(trainer)
             assert values.shape == trainer.storage.rewards.shape
 
 
@@ -228,7 +265,7 @@ def test_gae_lambda_sets_the_returns_the_critic_fits(pretrained, tmp_path):
         with finetuner(pretrained, tmp_path / f"l{lam}", reg="none", gae_lambda=lam,
                        running_reward_scale=False, env_kwargs={"episode_length": 16}) as trainer:  # fmt: skip
             rollout(trainer)
-            _, ret, values = compute_advantages(trainer, trainer.storage)
+            _, ret, values = compute_advantages(trainer)
             rewards, gamma = trainer.storage.rewards, trainer.ft.gamma
             nxt = _next_state_values(trainer, values)
         one_step = rewards + gamma * nxt
@@ -245,7 +282,7 @@ def test_reward_scale_multiplies_the_chunk_reward(pretrained, tmp_path, reward_s
     with finetuner(pretrained, tmp_path / "run", reg="none", reward_scale=reward_scale, gae_lambda=0.0,
                    running_reward_scale=False) as trainer:  # fmt: skip
         rollout(trainer)
-        _, ret, values = compute_advantages(trainer, trainer.storage)
+        _, ret, values = compute_advantages(trainer)
         rewards = trainer.storage.rewards
         target = ret - trainer.ft.gamma * _next_state_values(trainer, values)
     assert rewards.abs().min() > 0.1  # the toy env's reward is minus a distance: never near 0
@@ -262,7 +299,7 @@ def test_reward_scale_acts_with_the_running_scale_too(pretrained, tmp_path):
         ) as trainer:
             assert trainer.ft.running_reward_scale
             rollout(trainer)
-            _, ret, values = compute_advantages(trainer, trainer.storage)
+            _, ret, values = compute_advantages(trainer)
             rewards[scale] = trainer.storage.rewards.clone()
             targets[scale] = ret - trainer.ft.gamma * _next_state_values(trainer, values)
     assert torch.equal(rewards[1.0], rewards[3.0])  # same seed: the same rollout
@@ -278,7 +315,7 @@ def test_clip_eps_rate_shapes_the_clip_range_between_the_first_and_last_step(pre
     for rate in (0.5, 6.0):
         with finetuner(pretrained, tmp_path / f"r{rate}", reg="none", clip_eps=eps, clip_eps_base=base,
                        clip_eps_rate=rate) as trainer:  # fmt: skip
-            schedules[rate] = trainer.clip_eps.tolist()
+            schedules[rate] = trainer.learner.clip_eps.tolist()
             n = len(trainer.chain.ft_indices)
         assert n == 10
         expected = [

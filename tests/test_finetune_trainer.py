@@ -11,21 +11,29 @@ import torch
 from helpers import HUNG_WORKER_S, assert_same_rows, make_cfg
 
 from lerobot_sodp.finetune import objectives as obj
-from lerobot_sodp.finetune.advantages import compute_advantages
 from lerobot_sodp.finetune.buffers import episode_segments
-from lerobot_sodp.finetune.checkpoint import save_run
 from lerobot_sodp.finetune.config import PretrainDatasetConfig
-from lerobot_sodp.finetune.evaluation import evaluate
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.rollout import rollout
-from lerobot_sodp.finetune.run import FinetuneRun, build_run
+from lerobot_sodp.finetune.run import FinetuneRun
 from lerobot_sodp.finetune.storage import PairBatch
-from lerobot_sodp.finetune.trainer import add_successes, iterate, seeding_due, train
-from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss, update
+from lerobot_sodp.finetune.trainer import (
+    add_successes,
+    compute_advantages,
+    evaluate,
+    iterate,
+    regulariser_data,
+    rollout,
+    save,
+    seeding_due,
+    train,
+    update_step,
+)
+from lerobot_sodp.finetune.update import apply_gradients, regulariser_loss
+from lerobot_sodp.scripts.finetune import start_run
 
 
 def _grads(trainer: FinetuneRun, loss: torch.Tensor) -> torch.Tensor:
-    trainer.optimizers["planner"].zero_grad(set_to_none=True)
+    trainer.learner.optimizers["planner"].zero_grad(set_to_none=True)
     loss.backward()
     return torch.cat(
         [
@@ -40,7 +48,7 @@ def test_toy_env_mean_reward_rises_with_bc(pretrained, tmp_path):
         pretrained, tmp_path / "run", reg="bc", n_envs=8, n_steps=4, lr=3e-4, clip_eps=0.2, update_epochs=4,
         n_init_episodes=8, env_kwargs={"episode_length": 16, "success_distance": 0.6},
     )  # fmt: skip
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         rows = [iterate(trainer) for _ in range(9)]
     finally:
@@ -60,7 +68,7 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         n_envs=8,
         env_kwargs={"success_distance": 0.5},
     )
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         row = iterate(trainer)
         segs = episode_segments(trainer.storage.dones, trainer.storage.chunk_success)
@@ -69,7 +77,7 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
         assert row["phase"] == "seed" and row["env_steps"] == row["seed_env_steps"] > 0
         assert any(s[3] for s in segs) and not all(s[3] for s in segs), "need a mix of outcomes"
         assert len(trainer.target) == expected
-        while seeding_due(trainer):
+        while seeding_due(trainer.ft, trainer.counters, trainer.target, trainer.tasks, trainer.procs):
             iterate(trainer)
         assert trainer.counters.local_seed_episodes >= 6
         assert iterate(trainer)["phase"] == "train"
@@ -78,15 +86,15 @@ def test_seeding_keeps_only_successful_episodes_and_counts_apart(pretrained, tmp
 
 
 def test_nan_loss_skips_the_update_and_never_reaches_a_checkpoint(pretrained, tmp_path):
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
     try:
         rollout(trainer)
         before = [p.detach().clone() for p in trainer.policy.model.parameters()]
         adv = torch.full_like(trainer.storage.rewards, float("nan"))
-        stats = update(trainer, trainer.storage, adv, returns=torch.zeros_like(adv))
+        stats = update_step(trainer, adv, torch.zeros_like(adv))
         assert stats["updates"] == 0 and stats["skipped_updates"] > 0
         assert all(torch.equal(a, b) for a, b in zip(before, trainer.policy.model.parameters()))
-        path = save_run(trainer)
+        path = save(trainer)
         from safetensors.torch import load_file
 
         weights = load_file(path / "pretrained_model" / "model.safetensors")
@@ -95,7 +103,7 @@ def test_nan_loss_skips_the_update_and_never_reaches_a_checkpoint(pretrained, tm
         with torch.no_grad():
             next(trainer.policy.model.parameters()).view(-1)[0] = float("nan")
         with pytest.raises(RuntimeError, match="NaN"):
-            save_run(trainer)
+            save(trainer)
     finally:
         trainer.close()
 
@@ -107,7 +115,7 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
         extra["pretrain_dataset"] = PretrainDatasetConfig(
             repo_id="local/ft", root=str(pretrained.parents[3] / "pretrain_data")
         )
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg=reg, **extra))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", reg=reg, **extra))
     try:
         rollout(trainer)
         st = trainer.storage
@@ -135,24 +143,25 @@ def test_each_regulariser_changes_the_gradient(pretrained, tmp_path, reg):
 
         g_none = _grads(trainer, ppo())
         batch = PairBatch(chunk=chunk, step=k, obs=pair_obs, x_t=x_t, x_next=None, old_log_probs=None)
-        reg_loss = regulariser_loss(trainer, batch)
+        data = regulariser_data(trainer)
+        reg_loss = regulariser_loss(trainer.ft.reg, trainer.chain, data, batch, trainer.device)
         assert reg_loss is not None and math.isfinite(reg_loss.item()) and reg_loss.item() > 0
         g_reg = _grads(trainer, ppo() + reg_loss)
         assert not torch.allclose(g_none, g_reg, atol=1e-7)
     finally:
         trainer.close()
-    none = build_run(make_cfg(pretrained, tmp_path / "none", reg="none"))
+    none = start_run(make_cfg(pretrained, tmp_path / "none", reg="none"))
     try:
-        assert regulariser_loss(none, None) is None
+        assert regulariser_loss(none.ft.reg, none.chain, regulariser_data(none), None, none.device) is None
     finally:
         none.close()
 
 
 def test_bc_only_objective_has_no_ppo_term(pretrained, tmp_path):
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", objective="bc_only", reg="bc",
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", objective="bc_only", reg="bc",
                                  n_init_episodes=4, env_kwargs={"success_distance": 1.5}))  # fmt: skip
     try:
-        while seeding_due(trainer):
+        while seeding_due(trainer.ft, trainer.counters, trainer.target, trainer.tasks, trainer.procs):
             iterate(trainer)
         assert len(trainer.target) > 0
         before = [p.detach().clone() for p in trainer.policy.model.parameters()]
@@ -168,7 +177,7 @@ def test_bc_only_objective_has_no_ppo_term(pretrained, tmp_path):
 
 def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_path):
     common = dict(reg="bc", n_init_episodes=4, save_freq=1, env_kwargs={"success_distance": 1.2})
-    full = build_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=120, **common))
+    full = start_run(make_cfg(pretrained, tmp_path / "full", total_env_steps=120, **common))
     try:
         train(full)
     finally:
@@ -177,12 +186,12 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_p
     train_rows = [r for r in rows if r["phase"] == "train"]
     assert len(train_rows) >= 3
     stop_at = int(train_rows[1]["env_steps"])  # interrupt after the 2nd fine-tune iteration
-    part = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
+    part = start_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=stop_at, **common))
     try:
         train(part)
     finally:
         part.close()
-    resumed = build_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=120, resume=True, **common))
+    resumed = start_run(make_cfg(pretrained, tmp_path / "part", total_env_steps=120, resume=True, **common))
     try:
         assert resumed.counters.iteration == int(train_rows[1]["iteration"]) and len(resumed.target) > 0
         train(resumed)
@@ -197,13 +206,57 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(pretrained, tmp_p
     assert (tmp_path / "part" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()
 
 
+def test_a_checkpoint_with_the_old_seeding_counter_name_resumes(pretrained, tmp_path):
+    """Checkpoints written before the per-process seeding counter was named `local_seed_episodes` hold it as
+    `seed_episodes`: such a run resumes with that count, so its seeding does not start again."""
+    common = dict(reg="bc", n_init_episodes=4, save_freq=1, env_kwargs={"success_distance": 1.2})
+    run = start_run(make_cfg(pretrained, tmp_path / "run", total_env_steps=32, **common))
+    try:
+        path = train(run)
+        saved = run.counters
+    finally:
+        run.close()
+    assert saved.local_seed_episodes == 4 and saved.iteration == 1
+    state_file = path / "training_state" / "finetune_state_rank0.pt"
+    state = torch.load(state_file, weights_only=False)
+    state["counters"]["seed_episodes"] = state["counters"].pop("local_seed_episodes")
+    torch.save(state, state_file)
+    resumed = start_run(make_cfg(pretrained, tmp_path / "run", total_env_steps=64, resume=True, **common))
+    try:
+        assert resumed.counters == saved
+        train(resumed)
+    finally:
+        resumed.close()
+    assert [r["phase"] for r in read_metrics(tmp_path / "run" / "metrics.csv")] == ["seed", "train"]
+
+
+def test_build_run_leaves_the_callers_config_and_the_process_settings_as_they_are(pretrained, tmp_path):
+    """The run holds its own copy of the config (chain steps, device resolved); threads, the denormal flush
+    and the seeds are the console script's to set (`finetune.process.configure_process`)."""
+    from lerobot_sodp.finetune.checkpoint import config_record
+    from lerobot_sodp.finetune.process import open_processes
+    from lerobot_sodp.finetune.run import build_run
+
+    cfg = make_cfg(pretrained, tmp_path / "run", reg="none", ddim_steps=3, torch_threads=1)
+    before = config_record(cfg)
+    torch.set_num_threads(2)
+    tiny = torch.tensor([1e-40], dtype=torch.float32)  # a subnormal fp32 number
+    run = build_run(cfg, open_processes("cpu"), None)
+    try:
+        assert run.cfg.policy.num_inference_steps == run.chain.num_steps == 3
+        assert config_record(cfg) == before and cfg.policy.num_inference_steps == 10
+        assert torch.get_num_threads() == 2 and (tiny * 1.0).item() != 0.0
+    finally:
+        run.close()
+
+
 def test_a_stop_in_a_rollout_writes_one_checkpoint_of_the_iteration_before(pretrained, tmp_path, caplog):
     """What SIGINT/SIGTERM during the first rollout leaves (the handler sets `stop_requested`): the rollout
     is dropped and the state before it is saved, once."""
-    run = build_run(make_cfg(pretrained, tmp_path / "run", reg="none", total_env_steps=64))
+    run = start_run(make_cfg(pretrained, tmp_path / "run", reg="none", total_env_steps=64))
     try:
         run.stop_requested = True
-        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.checkpoint"):
+        with caplog.at_level(logging.INFO, logger="lerobot_sodp.finetune.trainer"):
             path = train(run)
     finally:
         run.close()
@@ -218,7 +271,7 @@ def test_crashed_env_worker_is_restarted(pretrained, tmp_path):
         pretrained, tmp_path / "run", reg="none", n_envs=2, async_envs=True, env_timeout_s=HUNG_WORKER_S,
         env_kwargs={"crash_at_step": 6, "crash_marker": str(marker)},
     )  # fmt: skip
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         episodes = rollout(trainer)
         assert marker.exists(), "the worker never crashed: the test did not test anything"
@@ -234,7 +287,7 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     cfg = make_cfg(
         pretrained, tmp_path / "run", reg="none", total_env_steps=64, eval_freq=0, n_eval_episodes=2
     )
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         train(trainer)
     finally:
@@ -243,7 +296,7 @@ def test_learning_curve_starts_with_the_pretrained_planner(pretrained, tmp_path)
     first, last = rows[0], rows[-1]
     assert (first["phase"], first["iteration"], first["env_steps"]) == ("pretrained", "0", "0")
     # the evaluation is deterministic: the untouched planner's own scores, as a fresh run measures them
-    fresh = build_run(make_cfg(pretrained, tmp_path / "fresh", reg="none", n_eval_episodes=2))
+    fresh = start_run(make_cfg(pretrained, tmp_path / "fresh", reg="none", n_eval_episodes=2))
     try:
         expected = evaluate(fresh)
     finally:
@@ -263,7 +316,7 @@ def test_pipelined_env_groups_fill_the_same_slots_as_one_group(pretrained, tmp_p
             pretrained, tmp_path / f"g{groups}", n_envs=3, async_envs=True, env_groups=groups,
             env_kwargs={"success_distance": 0.0},
         )  # fmt: skip
-        trainer = build_run(cfg)
+        trainer = start_run(cfg)
         try:
             envs = trainer.train_env
             assert [s.stop - s.start for s in envs.slices] == ([3] if groups == 1 else [2, 1])
@@ -285,26 +338,26 @@ def _snapshot(trainer: FinetuneRun) -> dict:
     return copy.deepcopy(
         {
             "planner": trainer.policy.model.state_dict(),
-            "critic": trainer.critic.state_dict(),
-            "optimizers": {k: o.state_dict() for k, o in trainer.optimizers.items()},
+            "critic": trainer.learner.critic.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in trainer.learner.optimizers.items()},
         }
     )
 
 
 def _restore_snapshot(trainer: FinetuneRun, snap: dict) -> None:
     trainer.policy.model.load_state_dict(snap["planner"])
-    trainer.critic.load_state_dict(snap["critic"])
-    for k, o in trainer.optimizers.items():
+    trainer.learner.critic.load_state_dict(snap["critic"])
+    for k, o in trainer.learner.optimizers.items():
         o.load_state_dict(copy.deepcopy(snap["optimizers"][k]))
 
 
 def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_path):
     """Planner and critic are clipped and stepped apart: scaling the critic's loss by 1e8 leaves the
     planner's update exactly as it was (with one shared norm clip it would all but vanish)."""
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", reg="none"))
     try:
         rollout(trainer)
-        adv, ret, _ = compute_advantages(trainer, trainer.storage)
+        adv, ret, _ = compute_advantages(trainer)
         st = trainer.storage
         obs = {k: v[:, 0].clone() for k, v in st.obs.items()}
         chains, old = st.chains[:, 0], st.log_probs[:, 0]
@@ -313,10 +366,11 @@ def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_pat
         for scale in (1.0, 1e8):
             _restore_snapshot(trainer, snap)
             new = trainer.chain.log_probs(obs, chains)
-            ppo, _ = obj.ppo_loss(new, old, adv[:, 0], trainer.clip_eps, trainer.log_prob_scale)
+            learner = trainer.learner
+            ppo, _ = obj.ppo_loss(new, old, adv[:, 0], learner.clip_eps, learner.log_prob_scale)
             feats = obj.StateCritic.features(obs, trainer.policy.config.state_input_keys)
-            critic = scale * (trainer.critic(feats) - ret[:, 0]).pow(2).mean()
-            norms = apply_gradients(trainer, ppo, critic)
+            critic = scale * (trainer.learner.critic(feats) - ret[:, 0]).pow(2).mean()
+            norms = apply_gradients(trainer.learner, ppo, critic, trainer.ft.max_grad_norm)
             assert norms is not None and norms["critic_grad_norm"] > 0
             steps[scale] = [
                 (p - snap["planner"][k]).clone() for k, p in trainer.policy.model.state_dict().items()
@@ -329,17 +383,18 @@ def test_a_huge_critic_loss_does_not_shrink_the_planner_step(pretrained, tmp_pat
 
 
 def test_critic_warmup_iterations_train_the_critic_only(pretrained, tmp_path):
-    trainer = build_run(make_cfg(pretrained, tmp_path / "run", reg="none", critic_warmup_iterations=1))
+    trainer = start_run(make_cfg(pretrained, tmp_path / "run", reg="none", critic_warmup_iterations=1))
     try:
-        planner = [p.detach().clone() for p in trainer.planner_params]
-        critic = [p.detach().clone() for p in trainer.critic_params]
+        planner = [p.detach().clone() for p in trainer.learner.planner_params]
+        critic = [p.detach().clone() for p in trainer.learner.critic_params]
         row = iterate(trainer)
         assert row["critic_warmup"] == 1 and "loss_ppo" not in row and row["loss_value"] > 0
-        assert all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
-        assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.critic_params, strict=True))
+        assert all(torch.equal(a, b) for a, b in zip(planner, trainer.learner.planner_params, strict=True))
+        assert not all(torch.equal(a, b) for a, b in zip(critic, trainer.learner.critic_params, strict=True))
         row = iterate(trainer)
         assert row["critic_warmup"] == 0 and "loss_ppo" in row
-        assert not all(torch.equal(a, b) for a, b in zip(planner, trainer.planner_params, strict=True))
+        after = trainer.learner.planner_params
+        assert not all(torch.equal(a, b) for a, b in zip(planner, after, strict=True))
     finally:
         trainer.close()
 
@@ -352,7 +407,7 @@ def test_training_episodes_run_to_the_time_limit_unless_end_on_success(pretraine
         pretrained, tmp_path / "run", reg="none", n_envs=2, end_on_success=end_on_success,
         env_kwargs={"success_distance": 100.0, "episode_length": 8},
     )  # fmt: skip
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         episodes = rollout(trainer)
         st = trainer.storage
@@ -380,10 +435,10 @@ def test_seeding_goes_on_until_a_success_or_its_budget(pretrained, tmp_path):
         pretrained, tmp_path / "run", objective="bc_only", reg="bc", n_envs=4, n_init_episodes=2,
         max_init_episodes=12, env_kwargs={"success_distance": 0.0},
     )  # fmt: skip
-    trainer = build_run(cfg)
+    trainer = start_run(cfg)
     try:
         phases = []
-        while seeding_due(trainer):
+        while seeding_due(trainer.ft, trainer.counters, trainer.target, trainer.tasks, trainer.procs):
             phases.append(iterate(trainer)["phase"])
         assert phases == ["seed"] * 3 and trainer.counters.local_seed_episodes == 12
         row = iterate(trainer)
@@ -399,11 +454,11 @@ def test_logprob_actions_clip_schedule_and_reward_scale_options(pretrained, tmp_
         "chunk": {"logprob_actions": "chunk"},
         "raw": {"running_reward_scale": False},
     }.items():
-        trainer = build_run(make_cfg(pretrained, tmp_path / name, reg="none", clip_eps=0.05,
+        trainer = start_run(make_cfg(pretrained, tmp_path / name, reg="none", clip_eps=0.05,
                                      clip_eps_base=0.005, gamma_denoising=0.5, **extra))  # fmt: skip
         try:
             rollout(trainer)
-            _, ret, _ = compute_advantages(trainer, trainer.storage)
+            _, ret, _ = compute_advantages(trainer)
             runs[name] = (trainer.storage.chains.clone(), trainer.storage.log_probs.clone(), ret, trainer)
         finally:
             trainer.close()
@@ -411,14 +466,14 @@ def test_logprob_actions_clip_schedule_and_reward_scale_options(pretrained, tmp_
     assert torch.equal(executed[0], chunk[0])  # the same chains (the mask does not change sampling) ...
     assert not torch.allclose(executed[1], chunk[1])  # ... but their log-probs cover other dims
     cfg = executed[3].policy.config
-    assert executed[3].log_prob_scale == 1 / (cfg.n_action_steps * 4)
-    assert chunk[3].log_prob_scale == 1 / (cfg.horizon * 4)
+    assert executed[3].learner.log_prob_scale == 1 / (cfg.n_action_steps * 4)
+    assert chunk[3].learner.log_prob_scale == 1 / (cfg.horizon * 4)
     assert not torch.allclose(executed[2], raw[2])  # the running scale changes the critic's targets
     assert raw[3].return_scaler is None and executed[3].return_scaler.std != 1.0
     k = len(executed[3].chain.ft_indices)
-    assert executed[3].clip_eps[0].item() == pytest.approx(0.005)
-    assert executed[3].clip_eps[-1].item() == pytest.approx(0.05)
-    assert executed[3].step_weights.tolist() == pytest.approx([0.5 ** (k - 1 - i) for i in range(k)])
+    assert executed[3].learner.clip_eps[0].item() == pytest.approx(0.005)
+    assert executed[3].learner.clip_eps[-1].item() == pytest.approx(0.05)
+    assert executed[3].learner.step_weights.tolist() == pytest.approx([0.5 ** (k - 1 - i) for i in range(k)])
 
 
 def test_an_env_config_outside_the_contract_is_refused(pretrained, tmp_path):
@@ -435,7 +490,7 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
     """Hand-made outcomes on a real rollout's storage: env 0 succeeds first in chunk 0 of 2, env 1 never."""
     sizes = {}
     for until in (False, True):
-        trainer = build_run(make_cfg(pretrained, tmp_path / f"u{until}", reg="bc", n_envs=2,
+        trainer = start_run(make_cfg(pretrained, tmp_path / f"u{until}", reg="bc", n_envs=2,
                                      target_until_success=until))  # fmt: skip
         try:
             rollout(trainer)
@@ -443,7 +498,7 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
             st.chunk_success[:] = torch.tensor([[True, False], [True, False]])
             st.terminated[:] = False
             st.truncated[:] = torch.tensor([[False, False], [True, True]])
-            add_successes(trainer, st)
+            add_successes(trainer.target, trainer.env_tasks, st, trainer.ft.target_until_success)
             sizes[until] = len(trainer.target)
             if until:  # the kept pair is chunk 0's, with its own observation window
                 assert torch.equal(trainer.target.buffers["toy"].chunks[0], st.chains[0, 0, -1])
@@ -455,15 +510,15 @@ def test_target_until_success_keeps_an_episode_up_to_its_first_success(pretraine
 def test_reg_timing_after_takes_the_regulariser_steps_after_the_ppo_epochs(pretrained, tmp_path):
     stats = {}
     for timing in ("joint", "after"):
-        trainer = build_run(make_cfg(pretrained, tmp_path / timing, reg="bc", reg_timing=timing))
+        trainer = start_run(make_cfg(pretrained, tmp_path / timing, reg="bc", reg_timing=timing))
         try:
             rollout(trainer)
             st = trainer.storage
             trainer.target.add_episode(
                 trainer.tasks[0], {k: v[:, 0] for k, v in st.obs.items()}, st.chains[:, 0, -1]
             )
-            adv, ret, _ = compute_advantages(trainer, st)
-            stats[timing] = update(trainer, st, adv, ret)
+            adv, ret, _ = compute_advantages(trainer)
+            stats[timing] = update_step(trainer, adv, ret)
             n_ft = len(trainer.chain.ft_indices)
         finally:
             trainer.close()

@@ -9,8 +9,8 @@ from helpers import make_cfg
 from lerobot.configs.default import WandBConfig
 
 from lerobot_sodp.finetune.metrics import read_metrics
-from lerobot_sodp.finetune.run import build_run
 from lerobot_sodp.finetune.trainer import train
+from lerobot_sodp.scripts.finetune import start_run
 
 
 def _scan(path: Path) -> dict[str, list] | None:
@@ -58,7 +58,7 @@ def test_wandb_gets_every_metrics_column_the_eval_video_and_the_checkpoint(pretr
     monkeypatch.setenv("WANDB_MODE", "offline")
     cfg = make_cfg(pretrained, tmp_path / "run", total_env_steps=64, eval_freq=1, n_eval_episodes=2)
     cfg.wandb = WandBConfig(enable=True, project="sodp-test", mode="offline")
-    run = build_run(cfg)
+    run = start_run(cfg)
     try:
         checkpoint = train(run)
     finally:
@@ -87,7 +87,7 @@ def test_wandb_gets_every_metrics_column_the_eval_video_and_the_checkpoint(pretr
 def test_wandb_stays_off_unless_enabled(pretrained, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     cfg = make_cfg(pretrained, tmp_path / "run", total_env_steps=16, eval_freq=1, n_eval_episodes=1)
-    run = build_run(cfg)
+    run = start_run(cfg)
     try:
         train(run)
     finally:

@@ -203,7 +203,7 @@ class Plan:
 
     # ---- (4) fine-tuning
     def finetune(self, planner: Planner, task: str, variant: str, seed: int) -> str:
-        """variant: a VARIANTS key, or bc_lam<x> (reg=bc with bc_weight x)."""
+        """variant: a VARIANTS key, or bc_lam<x> (reg=bc with reg_weight x)."""
         p = self.preset
         if variant.startswith("bc_lam"):
             reg, objective, weight = "bc", "ppo", float(variant.removeprefix("bc_lam"))
@@ -216,7 +216,7 @@ class Plan:
         if objective != "ppo":
             flags.append(f"--finetune.objective={objective}")
         if weight != 1.0:
-            flags.append(f"--finetune.bc_weight={weight_tag(weight)}")
+            flags.append(f"--finetune.reg_weight={weight_tag(weight)}")
         if reg == "pretrain":
             flags += [
                 f"--finetune.pretrain_dataset.root={planner.data_root}",

@@ -14,17 +14,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
+from lerobot_sodp.finetune.config import FinetuneConfig
 from lerobot_sodp.finetune.objectives import StateCritic
 from lerobot_sodp.finetune.storage import RolloutStorage
 from lerobot_sodp.finetune.tasks import per_task_state
-
-if TYPE_CHECKING:
-    from lerobot_sodp.finetune.run import FinetuneRun
 
 
 def whiten(x: Tensor, eps: float = 1e-8) -> Tensor:
@@ -159,40 +156,50 @@ class TaskReturnScalers:
             s.load_state_dict(states[t])
 
 
-def critic_values(run: FinetuneRun, obs: dict[str, Tensor]) -> Tensor:
-    """V of observation windows with any leading shape (..., T_o, ...) -> (...)."""
-    keys = run.critic_keys
-    lead = obs[keys[0]].shape[: -len(run.obs_shapes[keys[0]])]
-    flat = {k: obs[k].reshape(-1, *run.obs_shapes[k]).to(run.device) for k in keys}
-    return run.critic(StateCritic.features(flat, keys)).cpu().view(lead)
+def critic_values(
+    critic: StateCritic,
+    keys: list[str],
+    obs_shapes: dict[str, tuple[int, ...]],
+    device: torch.device,
+    obs: dict[str, Tensor],
+) -> Tensor:
+    """V of observation windows with any leading shape (..., T_o, ...) -> (...): the critic reads the `keys`
+    windows, each of shape obs_shapes[key]."""
+    lead = obs[keys[0]].shape[: -len(obs_shapes[keys[0]])]
+    flat = {k: obs[k].reshape(-1, *obs_shapes[k]).to(device) for k in keys}
+    return critic(StateCritic.features(flat, keys)).cpu().view(lead)
 
 
 @torch.no_grad()
 def compute_advantages(
-    run: FinetuneRun, storage: RolloutStorage
+    storage: RolloutStorage,
+    ft: FinetuneConfig,
+    task_envs: dict[str, Tensor],
+    return_scaler: TaskReturnScalers | None,
+    values_of: Callable[[dict[str, Tensor]], Tensor] | None,
+    reduce_sum: Callable[[float], float] = float,
 ) -> tuple[Tensor, Tensor | None, Tensor | None]:
-    """(advantages, returns, values), each (T, N); returns/values only for gae.
+    """(advantages, returns, values), each (T, N); returns/values only with a critic (`values_of`: V of
+    observation windows, `critic_values`; None: the whitened reward).
 
-    Rewards are divided by the running return std of their task, then multiplied by the constant
-    reward_scale (in this order, as DPPO: a constant applied first would cancel in the std); GAE
-    bootstraps time-limit truncations from V(last window) and stops the return at true terminations
-    only. Advantages are standardised within each task."""
-    ft = run.ft
+    Rewards are divided by the running return std of their task (`return_scaler`, its moments summed over
+    processes by `reduce_sum`), then multiplied by the constant reward_scale (in this order, as DPPO: a
+    constant applied first would cancel in the std); GAE bootstraps time-limit truncations from V(last
+    window) and stops the return at true terminations only. Advantages are standardised within each task
+    (`task_envs`: task -> its env columns)."""
     rewards = storage.rewards
-    if run.return_scaler is not None:
-        rewards = run.return_scaler.update_and_scale(
-            rewards, storage.dones, run.task_envs, reduce_sum=run.procs.sum
-        )
+    if return_scaler is not None:
+        rewards = return_scaler.update_and_scale(rewards, storage.dones, task_envs, reduce_sum=reduce_sum)
     rewards = rewards * ft.reward_scale
-    if run.critic is None:
-        return whiten_per_task(rewards, run.task_envs), None, None
-    values = critic_values(run, storage.obs)
+    if values_of is None:
+        return whiten_per_task(rewards, task_envs), None, None
+    values = values_of(storage.obs)
     next_values = next_state_values(
         values,
-        critic_values(run, storage.next_obs),
-        critic_values(run, storage.final_obs),
+        values_of(storage.next_obs),
+        values_of(storage.final_obs),
         storage.terminated,
         storage.truncated,
     )
     adv, returns = gae(rewards, values, next_values, storage.dones, ft.gamma, ft.gae_lambda)
-    return whiten_per_task(adv, run.task_envs), returns, values
+    return whiten_per_task(adv, task_envs), returns, values

@@ -10,9 +10,9 @@ them:
                             (run counters, target buffer, reward scale, per-process RNG)
     checkpoints/last -> <env_steps>
 
-The run folder beside them holds metrics.csv and learning_curve.png. `resume_point` decides where a run
-starts (the checkpoint it continues, or nothing) and `save_run` / `restore_run` write and read a run's whole
-state.
+The run folder beside them holds metrics.csv and learning_curve.png (the names: `paths.py`). `resume_point`
+decides where a run starts (the checkpoint it continues, or nothing); `save_checkpoint` (with every
+process's `rank_state`) writes a run's whole state and `restore_state` reads it back.
 
 A checkpoint is written to a hidden staging sibling (`.<step>.tmp-<pid>-<id>`, as every writer here:
 `lerobot_sodp.data.writing.staging`) and renamed into place, and refused if any weight is not finite, so a
@@ -220,5 +220,7 @@ def restore_state(
     if return_scaler is not None and state.get("return_scaler") is not None:
         return_scaler.load_state_dict(state["return_scaler"])
     set_rng_state(state["rng"])
-    logger.info(f"Resumed from {checkpoint_dir} at iteration {counters.iteration}, {counters.env_steps} env steps")
+    logger.info(
+        f"Resumed from {checkpoint_dir} at iteration {counters.iteration}, {counters.env_steps} env steps"
+    )
     return counters

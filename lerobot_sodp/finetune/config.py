@@ -28,6 +28,7 @@ OBJECTIVES = ("ppo", "bc_only")
 ADVANTAGES = ("whiten", "gae")
 REGULARISERS = ("bc", "none", "kl", "pretrain")
 LOGPROB_ACTIONS = ("executed", "chunk")
+LOGPROB_REDUCTIONS = ("mean", "sum")
 REG_TIMINGS = ("joint", "after")
 
 logger = logging.getLogger(__name__)
@@ -153,8 +154,11 @@ class FinetuneConfig:
     # `bc`: L_pre on the target buffer; `none`; `kl`: per-step Gaussian KL to the frozen pre-trained model;
     # `pretrain`: L_pre on the pre-training dataset.
     reg: str = "bc"
-    # lambda, the weight of the regulariser.
-    bc_weight: float = 1.0
+    # lambda, the weight of the regulariser (whichever --finetune.reg is: bc, kl or pretrain).
+    reg_weight: float = 1.0
+    # Deprecated alias of reg_weight (its name before the kl and pretrain regularisers shared it); still
+    # read, with a warning. None = not given.
+    bc_weight: float | None = None
     # `joint`: the regulariser is added to the PPO loss at every minibatch step (SODP's L_imp + lambda L_BC);
     # `after`: it takes as many steps of its own after the PPO epochs, so that it does not move the policy
     # inside PPO's trust region.
@@ -196,30 +200,49 @@ class FinetuneConfig:
     update_threads: int | None = None
 
     def __post_init__(self) -> None:
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"--finetune.objective must be one of {OBJECTIVES}, got '{self.objective}'.")
-        if self.advantage not in ADVANTAGES:
-            raise ValueError(f"--finetune.advantage must be one of {ADVANTAGES}, got '{self.advantage}'.")
-        if self.logprob_reduction not in ("mean", "sum"):
+        self._take_deprecated_aliases()
+        self._check_choices()
+        self._check_ranges()
+
+    def _take_deprecated_aliases(self) -> None:
+        """--finetune.bc_weight sets reg_weight (once: the alias is cleared, so a saved config holds
+        reg_weight alone)."""
+        if self.bc_weight is None:
+            return
+        default = FinetuneConfig.__dataclass_fields__["reg_weight"].default
+        if self.reg_weight not in (default, self.bc_weight):
             raise ValueError(
-                f"--finetune.logprob_reduction must be 'mean' or 'sum', got '{self.logprob_reduction}'."
+                f"--finetune.bc_weight={self.bc_weight} and --finetune.reg_weight={self.reg_weight} "
+                "disagree; give reg_weight only (bc_weight is its deprecated alias)."
             )
-        if self.logprob_actions not in LOGPROB_ACTIONS:
+        logger.warning(
+            "--finetune.bc_weight is deprecated: it is --finetune.reg_weight (it weights every "
+            f"regulariser); reg_weight={self.bc_weight} is used."
+        )
+        self.reg_weight, self.bc_weight = self.bc_weight, None
+
+    def _check_choices(self) -> None:
+        for name, choices in (
+            ("objective", OBJECTIVES),
+            ("advantage", ADVANTAGES),
+            ("logprob_reduction", LOGPROB_REDUCTIONS),
+            ("logprob_actions", LOGPROB_ACTIONS),
+            ("reg_timing", REG_TIMINGS),
+            ("reg", REGULARISERS),
+            ("precision", PRECISIONS),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"--finetune.{name} must be one of {choices}, got '{getattr(self, name)}'.")
+        if self.objective == "bc_only" and (self.reg == "none" or self.reg_weight == 0.0):
             raise ValueError(
-                f"--finetune.logprob_actions must be one of {LOGPROB_ACTIONS}, got '{self.logprob_actions}'."
-            )
-        if self.reg_timing not in REG_TIMINGS:
-            raise ValueError(f"--finetune.reg_timing must be one of {REG_TIMINGS}, got '{self.reg_timing}'.")
-        if self.reg not in REGULARISERS:
-            raise ValueError(f"--finetune.reg must be one of {REGULARISERS}, got '{self.reg}'.")
-        if self.objective == "bc_only" and (self.reg == "none" or self.bc_weight == 0.0):
-            raise ValueError(
-                "Nothing to optimise: --finetune.objective=bc_only needs a regulariser with bc_weight > 0."
+                "Nothing to optimise: --finetune.objective=bc_only needs a regulariser with reg_weight > 0."
             )
         if self.reg == "pretrain" and not self.pretrain_dataset.root:
             raise ValueError(
                 "--finetune.reg=pretrain needs --finetune.pretrain_dataset.root=<LeRobotDataset root>."
             )
+
+    def _check_ranges(self) -> None:
         for name in (
             "n_envs",
             "env_groups",
@@ -245,20 +268,18 @@ class FinetuneConfig:
         for name in ("gamma", "gae_lambda", "gamma_denoising"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"--finetune.{name} must be in [0, 1], got {getattr(self, name)}.")
-        if self.ft_denoising_steps is not None and self.ft_denoising_steps < 1:
-            raise ValueError(f"--finetune.ft_denoising_steps must be >= 1, got {self.ft_denoising_steps}.")
-        if self.ddim_steps is not None and self.ddim_steps < 1:
-            raise ValueError(f"--finetune.ddim_steps must be >= 1, got {self.ddim_steps}.")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"--finetune.precision must be one of {PRECISIONS}, got '{self.precision}'.")
-        if self.noise_clip is not None and self.noise_clip <= 0:
-            raise ValueError(f"--finetune.noise_clip must be > 0 (or None), got {self.noise_clip}.")
+        for name in ("ft_denoising_steps", "ddim_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--finetune.{name} must be >= 1, got {value}.")
+        for name in ("noise_clip", "target_kl"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise ValueError(f"--finetune.{name} must be > 0 (or None), got {value}.")
         for name in ("chain_eta", "chain_min_std"):
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"--finetune.{name} must be >= 0 (or None), got {value}.")
-        if self.target_kl is not None and self.target_kl <= 0:
-            raise ValueError(f"--finetune.target_kl must be > 0 (or None), got {self.target_kl}.")
 
     @property
     def uses_ppo(self) -> bool:

@@ -1,5 +1,5 @@
-"""The names of a fine-tune's files and folders, in one place: the run folder (metrics.csv, the learning curve,
-the evaluation videos) and the checkpoint layout (lerobot-train's, written by `checkpoint.py`).
+"""The names of a fine-tune's files and folders, in one place: the run folder (metrics.csv, the learning
+curve, the evaluation videos) and the checkpoint layout (lerobot-train's, written by `checkpoint.py`).
 
 Path arithmetic only, so that the config can name a checkpoint's folders without importing the checkpoint
 writer (torch, safetensors).

@@ -7,57 +7,99 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 import torch
-from lerobot.envs.utils import preprocess_observation
 from lerobot.utils.random_utils import get_rng_state, set_rng_state
-from torch import Tensor
 
 from lerobot_sodp.envs.split_calls import EnvGroups, EnvWorkerError
+from lerobot_sodp.finetune.chain import FineTunedChain
+from lerobot_sodp.finetune.counters import RunCounters
 from lerobot_sodp.finetune.storage import RolloutStorage
-
-if TYPE_CHECKING:
-    from lerobot_sodp.finetune.run import FinetuneRun
+from lerobot_sodp.policy_inputs import ObservationAdapter
 
 logger = logging.getLogger(__name__)
 
 
 class RolloutInterruptedError(Exception):
-    """SIGINT/SIGTERM arrived during a rollout; the fine-tuner checkpoints the last completed iteration."""
+    """SIGINT/SIGTERM arrived during a rollout; the fine-tuner checkpoints the last completed iteration.
+    `envs`: the training envs at that moment (new ones when crashed workers were restarted before it)."""
+
+    def __init__(self, envs: EnvGroups | None = None):
+        super().__init__("rollout interrupted")
+        self.envs = envs
 
 
-class ObservationAdapter:
-    """Env observation windows -> normalised LeRobot batches (B, T_o, ...), with LeRobot's key mapping and the
-    checkpoint's own preprocessor (so fine-tuning sees exactly what lerobot-eval feeds the policy)."""
+@dataclass(frozen=True)
+class RolloutPolicy:
+    """What samples the rollout's chunks: the chain, and the processors around it."""
 
-    def __init__(self, preprocessor, keys: list[str]):
-        self.preprocessor, self.keys = preprocessor, keys
+    chain: FineTunedChain
+    adapter: ObservationAdapter
+    postprocessor: Callable
 
-    def __call__(self, obs: dict[str, np.ndarray]) -> dict[str, Tensor]:
-        batch = preprocess_observation(obs)
-        missing = [k for k in self.keys if k not in batch]
-        if missing:
-            raise KeyError(
-                f"env observations {sorted(obs)} map to {sorted(batch)}; the policy needs {missing}"
-            )
-        out = self.preprocessor({k: batch[k] for k in self.keys})
-        return {k: out[k] for k in self.keys}
+
+@dataclass
+class Rollout:
+    """A rollout's outcome: its ended episodes and the envs it ended on (new ones after a restart)."""
+
+    episodes: list[dict]
+    envs: EnvGroups
+
+
+def env_seeds(seed: int, rank: int, iteration: int, n_envs: int) -> list[int]:
+    """The envs' reset seeds of an iteration: derived from (seed, rank, iteration), so a redone rollout
+    (and a resumed run's) is the same."""
+    return [int(s) for s in np.random.SeedSequence([seed, rank, iteration]).generate_state(n_envs)]
+
+
+def _record_chunk(storage: RolloutStorage, t: int, sl: slice, reward, info: dict, adapter) -> list[dict]:
+    """A group's chunk t into storage (rewards, ends, the window a truncated episode ended on); returns the
+    episodes that ended in it."""
+    storage.rewards[t, sl] = torch.as_tensor(reward, dtype=torch.float32)
+    storage.terminated[t, sl] = torch.as_tensor(info["terminated"])
+    storage.truncated[t, sl] = torch.as_tensor(info["truncated"])
+    storage.chunk_success[t, sl] = torch.as_tensor(info["chunk_success"])
+    storage.env_steps[t, sl] = torch.as_tensor(info["chunk_env_steps"])
+    ended = np.flatnonzero(info["truncated"])
+    if len(ended):  # the vector env's info also holds `_<key>` masks: drop them
+        windows = {k: v[ended] for k, v in info["final_window"].items() if not k.startswith("_")}
+        final = adapter(windows)
+        for k in storage.final_obs:
+            storage.final_obs[k][t, torch.as_tensor(sl.start + ended)] = final[k].cpu()
+    return [
+        {
+            "env": sl.start + int(e),
+            "success": bool(info["episode_success"][e]),
+            "return": float(info["episode_return"][e]),
+            "length": int(info["episode_length"][e]),
+        }
+        for e in np.flatnonzero(info["episode_done"])
+    ]
+
+
+def _sample_and_send(vec, sl: slice, t: int, obs: dict, policy: RolloutPolicy, storage: RolloutStorage):
+    """Sample a group's chunk t through the chain, send it to the group's workers and store it."""
+    chains, log_probs = policy.chain.sample(obs)
+    actions = policy.postprocessor(chains[:, -1, policy.chain.sampler.executed])
+    vec.step_async(actions.cpu().numpy())
+    for k in storage.obs:
+        storage.obs[k][t, sl] = obs[k].cpu()
+    storage.chains[t, sl] = chains.cpu()
+    storage.log_probs[t, sl] = log_probs.cpu()
 
 
 @torch.no_grad()
 def collect(
     envs: EnvGroups,
     seeds: list[int],
-    chain,
-    adapter: ObservationAdapter,
-    postprocessor,
+    policy: RolloutPolicy,
     storage: RolloutStorage,
     timeout: float | None,
     should_stop: Callable[[], bool] | None = None,
 ) -> list[dict]:
-    """Rollout phase: reset with `seeds`, run storage.n_steps chunks per env, fill `storage`.
+    """Reset with `seeds`, run storage.n_steps chunks per env, fill `storage`.
 
     The groups are pipelined: group g's chunk t is sampled while the other groups' chunks are executing.
     Returns the episodes that ended in this rollout: [{"env", "success", "return", "length"}].
@@ -65,53 +107,26 @@ def collect(
     episodes: list[dict] = []
     for vec, sl in zip(envs.groups, envs.slices, strict=True):
         vec.reset_async(seeds[sl])
-    obs = [adapter(vec.reset_wait(timeout)[0]) for vec in envs.groups]
+    obs = [policy.adapter(vec.reset_wait(timeout)[0]) for vec in envs.groups]
+    in_flight = [False] * len(envs.groups)
 
     def finish(g: int, t: int) -> None:
         """Collect group g's chunk t from its workers."""
+        in_flight[g] = False
         raw, reward, _, _, info = envs.groups[g].step_wait(timeout)
-        sl = envs.slices[g]
-        storage.rewards[t, sl] = torch.as_tensor(reward, dtype=torch.float32)
-        storage.terminated[t, sl] = torch.as_tensor(info["terminated"])
-        storage.truncated[t, sl] = torch.as_tensor(info["truncated"])
-        storage.chunk_success[t, sl] = torch.as_tensor(info["chunk_success"])
-        storage.env_steps[t, sl] = torch.as_tensor(info["chunk_env_steps"])
-        ended = np.flatnonzero(info["truncated"])
-        if len(ended):  # the vector env's info also holds `_<key>` masks: drop them
-            windows = {k: v[ended] for k, v in info["final_window"].items() if not k.startswith("_")}
-            final = adapter(windows)
-            for k in storage.final_obs:
-                storage.final_obs[k][t, torch.as_tensor(sl.start + ended)] = final[k].cpu()
-        for e in np.flatnonzero(info["episode_done"]):
-            episodes.append(
-                {
-                    "env": sl.start + int(e),
-                    "success": bool(info["episode_success"][e]),
-                    "return": float(info["episode_return"][e]),
-                    "length": int(info["episode_length"][e]),
-                }
-            )
-        obs[g] = adapter(raw)
+        episodes.extend(_record_chunk(storage, t, envs.slices[g], reward, info, policy.adapter))
+        obs[g] = policy.adapter(raw)
 
-    in_flight = [False] * len(envs.groups)
     try:
         for t in range(storage.n_steps):
             for g, (vec, sl) in enumerate(zip(envs.groups, envs.slices, strict=True)):
                 if should_stop is not None and should_stop():
                     raise RolloutInterruptedError
                 if t > 0:
-                    in_flight[g] = False
                     finish(g, t - 1)
-                chains, log_probs = chain.sample(obs[g])
-                actions = postprocessor(chains[:, -1, chain.sampler.executed])
-                vec.step_async(actions.cpu().numpy())
+                _sample_and_send(vec, sl, t, obs[g], policy, storage)
                 in_flight[g] = True
-                for k in storage.obs:
-                    storage.obs[k][t, sl] = obs[g][k].cpu()
-                storage.chains[t, sl] = chains.cpu()
-                storage.log_probs[t, sl] = log_probs.cpu()
         for g in range(len(envs.groups)):
-            in_flight[g] = False
             finish(g, storage.n_steps - 1)
     except RolloutInterruptedError:
         for g in np.flatnonzero(in_flight):  # leave no step pending: the envs are reset next time
@@ -123,37 +138,37 @@ def collect(
     return episodes
 
 
-def rollout(run: FinetuneRun) -> list[dict]:
-    """Fill `run.storage` from every training env; returns the episodes that ended. Env seeds derive from
-    (seed, rank, iteration), so a redone rollout (after restarting crashed or hung workers) is identical."""
-    ft = run.ft
-    seeds = np.random.SeedSequence([run.cfg.seed, run.procs.rank, run.counters.iteration]).generate_state(
-        ft.n_envs
-    )
+def rollout(
+    envs: EnvGroups,
+    make_envs: Callable[[], EnvGroups],
+    seeds: list[int],
+    policy: RolloutPolicy,
+    storage: RolloutStorage,
+    counters: RunCounters,
+    *,
+    timeout: float | None,
+    max_restarts: int = 0,
+    should_stop: Callable[[], bool] | None = None,
+) -> Rollout:
+    """Fill `storage` from every env of `envs`. A crashed or hung worker closes the envs, `make_envs` opens
+    new ones and the rollout is redone from the same seeds and RNG state, so it is identical; each restart
+    counts in `counters.env_restarts`, and the run gives up after `max_restarts` of them in all."""
     rng = get_rng_state()
     while True:
         try:
-            return collect(
-                run.train_env,
-                [int(s) for s in seeds],
-                run.chain,
-                run.adapter,
-                run.postprocessor,
-                run.storage,
-                ft.env_timeout_s,
-                should_stop=(lambda: run.stop_requested) if run.procs.world == 1 else None,
-            )
-        except RolloutInterruptedError:
+            return Rollout(collect(envs, seeds, policy, storage, timeout, should_stop), envs)
+        except RolloutInterruptedError as e:
             set_rng_state(rng)
+            e.envs = envs
             raise
         except EnvWorkerError as e:
-            run.counters.env_restarts += 1
-            run.train_env.close(terminate=True)  # the workers may already be gone
-            if run.counters.env_restarts > ft.max_env_restarts:
+            counters.env_restarts += 1
+            envs.close(terminate=True)  # the workers may already be gone
+            if counters.env_restarts > max_restarts:
                 raise RuntimeError(
-                    f"env workers failed {run.counters.env_restarts} times (--finetune.max_env_restarts="
-                    f"{ft.max_env_restarts}); last error: {e}"
+                    f"env workers failed {counters.env_restarts} times (--finetune.max_env_restarts="
+                    f"{max_restarts}); last error: {e}"
                 ) from e
             logger.warning(f"env worker failure ({e}); restarting the envs and redoing the rollout")
-            run.train_env = run.make_train_envs()
+            envs = make_envs()
             set_rng_state(rng)

@@ -1,12 +1,14 @@
 """The run record of a fine-tune: everything the loop reads and writes, built once by `build_run`.
 
-The loop (`trainer.py`) and the phases (`rollout`, `advantages`, `update`, `evaluation`, `checkpoint`) are
-functions over this record, so every piece of state a phase touches is named here.
+The record owns the run's parts; the phases (`rollout`, `advantages`, `update`, `evaluation`,
+`checkpoint`) are functions over the parts they are given, and `trainer.py` hands them over, so what a phase
+reads and writes is in its signature.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import logging
 import math
@@ -16,7 +18,6 @@ from pathlib import Path
 
 import torch
 from lerobot.policies.factory import make_pre_post_processors
-from lerobot.utils.random_utils import set_seed
 
 from lerobot_sodp.constants import ACTION
 from lerobot_sodp.envs.base import FinetuneEnvConfig
@@ -31,18 +32,20 @@ from lerobot_sodp.finetune.config import FinetuneConfig, FinetunePipelineConfig
 from lerobot_sodp.finetune.counters import RunCounters
 from lerobot_sodp.finetune.distributed import Processes
 from lerobot_sodp.finetune.metrics import MetricsLog, per_task_metric_columns
+from lerobot_sodp.finetune.paths import METRICS_CSV, pretrained_dir
 from lerobot_sodp.finetune.policies import FinetunePolicy, policy_kind
-from lerobot_sodp.finetune.precision import flush_denormals, resolve_precision
-from lerobot_sodp.finetune.rollout import ObservationAdapter
+from lerobot_sodp.finetune.precision import resolve_precision
 from lerobot_sodp.finetune.storage import RolloutStorage
 from lerobot_sodp.finetune.tasks import assign_tasks, envs_by_task
+from lerobot_sodp.finetune.update import Learner
+from lerobot_sodp.policy_inputs import ObservationAdapter
 
 logger = logging.getLogger(__name__)
 
 
 @dataclass(eq=False)
 class FinetuneRun:
-    cfg: FinetunePipelineConfig
+    cfg: FinetunePipelineConfig  # the run's own copy (policy device and chain steps resolved)
     ft: FinetuneConfig
     env_cfg: FinetuneEnvConfig
     procs: Processes
@@ -58,20 +61,12 @@ class FinetuneRun:
     chain: FineTunedChain
     precision: str
     obs_shapes: dict[str, tuple[int, ...]]  # each observation key's window shape (T_o, ...)
-    # ---- the PPO objective's constants, per fine-tuned denoising step
-    clip_eps: torch.Tensor
-    step_weights: torch.Tensor
-    log_prob_scale: float
     # ---- tasks: env i of the rollout runs env_tasks[i]
     tasks: list[str]
     env_tasks: list[str]
     task_envs: dict[str, torch.Tensor]  # task -> the env indices (rollout columns) that run it
-    # ---- optimisation
-    planner_params: list[torch.nn.Parameter]
-    critic: obj.StateCritic | None
-    critic_params: list[torch.nn.Parameter]
-    critic_keys: list[str]
-    optimizers: dict[str, torch.optim.Optimizer]
+    # ---- optimisation: parameters, optimizers, critic, the PPO constants (`update.Learner`)
+    learner: Learner
     return_scaler: TaskReturnScalers | None
     target: TaskTargetBuffers | None
     reg_batch_size: int
@@ -96,64 +91,104 @@ class FinetuneRun:
                     env.close()
 
 
-_UNCHECKED = object()
+def build_run(cfg: FinetunePipelineConfig, procs: Processes, resumed_from: Path | None) -> FinetuneRun:
+    """Policy, chain, critic, optimizers, buffers, scalers, envs, storage and counters of a run, restored
+    from `resumed_from` (`checkpoint.check_start`'s answer: the checkpoint to continue, or None).
 
-
-def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHECKED) -> FinetuneRun:
-    """Policy, chain, critic, optimizers, buffers, scalers, envs, storage and counters of a run (restored
-    from `resumed_from`, the answer of `checkpoint.check_start`, which runs here unless the caller ran it)."""
-    from accelerate import Accelerator
-
-    if resumed_from is _UNCHECKED:
-        resumed_from = checkpoint.check_start(cfg)
-    ft, env_cfg = cfg.finetune, cfg.env
-    procs = Processes(accelerator or Accelerator(cpu=cfg.policy.device == "cpu"))
+    `cfg` is left as it is (the run holds a copy); the process-wide settings (threads, seeds) are the
+    caller's (`finetune.process.configure_process`)."""
     procs.barrier()  # every process judged the output folder before anyone writes to it
-    if ft.torch_threads:
-        torch.set_num_threads(ft.torch_threads)
-    flush_denormals()
-    set_seed(cfg.seed + procs.rank)
-    device = procs.device
+    cfg = run_config(cfg, procs.device)
+    ft, device = cfg.finetune, procs.device
+    load_from = pretrained_dir(resumed_from) if resumed_from else Path(cfg.policy.pretrained_path)
+    parts, preprocessor, postprocessor, chain = _load_policy(cfg, load_from, resumed_from is not None, device)
+    pcfg = parts.policy.config
+    obs_keys = parts.observation_keys
+    obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in obs_keys}
+    tasks = cfg.env.task_names()
+    env_tasks = assign_tasks(tasks, ft.n_envs)  # env i runs env_tasks[i] (round-robin)
+    learner = _learner(cfg, parts, chain, obs_shapes, procs)
+    # Chunks per regulariser batch: by default as many as a PPO minibatch's pairs come from.
+    reg_batch_size = ft.reg_batch_size or max(1, ft.minibatch_size // len(chain.ft_indices))
+    make_env = functools.partial(_make_env, cfg.env, pcfg, ft.async_envs)
+    make_train_envs = functools.partial(_make_train_envs, make_env, env_tasks, ft)
+    n_steps = ft.n_steps or math.ceil(cfg.env.episode_length / pcfg.n_action_steps)
+    chain_shape = (chain.num_steps + 1, *parts.denoiser.chunk_shape)
+    train_env = make_train_envs()
+    run = FinetuneRun(
+        cfg=cfg, ft=ft, env_cfg=cfg.env, procs=procs, device=device, output_dir=Path(cfg.output_dir),
+        resumed_from=resumed_from, policy=parts.policy, parts=parts, preprocessor=preprocessor,
+        postprocessor=postprocessor, adapter=ObservationAdapter(preprocessor, obs_keys), chain=chain,
+        precision=chain.precision, obs_shapes=obs_shapes, tasks=tasks, env_tasks=env_tasks,
+        task_envs=envs_by_task(env_tasks), learner=learner,
+        return_scaler=TaskReturnScalers(tasks, ft.gamma) if ft.running_reward_scale else None,
+        target=(
+            TaskTargetBuffers(tasks, ft.target_size, obs_shapes, chain_shape[1:]) if ft.uses_target_buffer
+            else None
+        ),
+        reg_batch_size=reg_batch_size,
+        pretrain_batches=(
+            _pretrain_batches(ft, pcfg, cfg.seed + procs.rank, preprocessor, obs_keys, reg_batch_size)
+            if ft.reg == "pretrain" else None
+        ),
+        n_steps=n_steps, make_train_envs=make_train_envs, make_env=make_env, train_env=train_env,
+        storage=RolloutStorage.allocate(n_steps, ft.n_envs, obs_shapes, chain_shape, len(chain.ft_indices)),
+    )  # fmt: skip
+    try:
+        _resume_and_log(run)
+    except BaseException:
+        run.close()
+        raise
+    return run
 
-    # ---- Policy, processors and the frozen pre-trained copy
-    load_from = checkpoint.pretrained_dir(resumed_from) if resumed_from else Path(cfg.policy.pretrained_path)
-    cfg.policy.device = device.type
-    own_steps = cfg.policy.num_inference_steps
-    cfg.policy.num_inference_steps = cfg.chain_steps  # the chain that is sampled, fine-tuned and saved
+
+def run_config(cfg: FinetunePipelineConfig, device: torch.device) -> FinetunePipelineConfig:
+    """The run's copy of `cfg`: the policy on `device`, sampling the fine-tuned chain's steps (what is
+    sampled, fine-tuned and saved). The caller's config is not touched."""
+    policy = copy.deepcopy(cfg.policy)
+    policy.device = device.type
+    own_steps = policy.num_inference_steps
+    policy.num_inference_steps = cfg.chain_steps
+    run_cfg = copy.copy(cfg)  # no __post_init__: the policy is not looked up again
+    run_cfg.policy = policy
+    logger.info(f"chain of {run_cfg.chain_steps} DDIM steps (the planner's own: {own_steps})")
+    return run_cfg
+
+
+def _load_policy(cfg: FinetunePipelineConfig, load_from: Path, resumed: bool, device: torch.device):
+    """The policy's parts, its processors and the fine-tuned chain (with its frozen pre-trained copy)."""
+    ft = cfg.finetune
     precision = resolve_precision(ft.precision, device)
-    logger.info(
-        f"chain of {cfg.chain_steps} DDIM steps (the planner's own: {own_steps}); denoiser precision "
-        f"{precision} in the update, fp32 in the rollout and evaluation"
-    )
-    parts = policy_kind(cfg.policy).load(cfg, load_from, resumed_from is not None, device)
-    policy = parts.policy
-    policy.eval()
+    logger.info(f"denoiser precision {precision} in the update, fp32 in the rollout and evaluation")
+    parts = policy_kind(cfg.policy).load(cfg, load_from, resumed, device)
+    parts.policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
-        policy.config,
+        parts.policy.config,
         pretrained_path=str(load_from),
         preprocessor_overrides={"device_processor": {"device": device.type}},
     )
-    pcfg = policy.config
     chain = FineTunedChain(
         parts.denoiser,
         ft.ft_denoising_steps,
-        log_prob_mask=_log_prob_mask(ft, pcfg, parts.sampler.executed, device),
+        log_prob_mask=_log_prob_mask(ft, parts.policy.config, parts.sampler.executed, device),
         noise_clip=ft.noise_clip,
         log_prob_clamp=(ft.logprob_min, None) if ft.logprob_min is not None else None,
         precision=precision,
         sampler=parts.sampler,
     )
-    obs_keys = parts.observation_keys
-    obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in obs_keys}
-    chain_shape = (chain.num_steps + 1, *parts.denoiser.chunk_shape)
-    n_ft = len(chain.ft_indices)
-    base = ft.clip_eps if ft.clip_eps_base is None else ft.clip_eps_base
+    return parts, preprocessor, postprocessor, chain
 
-    # ---- Tasks: env i runs env_tasks[i] (round-robin); with several, one planner learns them all
-    tasks = env_cfg.task_names()
-    env_tasks = assign_tasks(tasks, ft.n_envs)
 
-    # ---- Optimizers (planner and critic apart), critic, reward scale, target buffer, pre-training data
+def _learner(
+    cfg: FinetunePipelineConfig,
+    parts: FinetunePolicy,
+    chain: FineTunedChain,
+    obs_shapes: dict[str, tuple[int, ...]],
+    procs: Processes,
+) -> Learner:
+    """Planner and critic parameters with their own optimizers, and the PPO objective's constants per
+    fine-tuned denoising step."""
+    ft, device = cfg.finetune, procs.device
     planner_params = list(parts.denoiser.parameters())
     optimizers = {"planner": torch.optim.Adam(planner_params, lr=ft.lr, eps=1e-5)}
     critic, critic_params = None, []
@@ -166,51 +201,37 @@ def build_run(cfg: FinetunePipelineConfig, accelerator=None, resumed_from=_UNCHE
             critic = obj.StateCritic(in_dim, ft.critic_hidden_dim).to(device)
         critic_params = list(critic.parameters())
         optimizers["critic"] = torch.optim.Adam(critic_params, lr=ft.critic_lr, eps=1e-5)
-    # Chunks per regulariser batch: by default as many as a PPO minibatch's pairs come from.
-    reg_batch_size = ft.reg_batch_size or max(1, ft.minibatch_size // n_ft)
-    adapter = ObservationAdapter(preprocessor, obs_keys)
-
-    # ---- Envs
-    make_env = functools.partial(_make_env, env_cfg, pcfg, ft.async_envs)
-    make_train_envs = functools.partial(_make_train_envs, make_env, env_tasks, ft)
-    n_steps = ft.n_steps or math.ceil(env_cfg.episode_length / pcfg.n_action_steps)
-    train_env = make_train_envs()
-    run = FinetuneRun(
-        cfg=cfg, ft=ft, env_cfg=env_cfg, procs=procs, device=device, output_dir=Path(cfg.output_dir),
-        resumed_from=resumed_from, policy=policy, parts=parts, preprocessor=preprocessor,
-        postprocessor=postprocessor, adapter=adapter, chain=chain, precision=precision, obs_shapes=obs_shapes,
+    n_ft = len(chain.ft_indices)
+    base = ft.clip_eps if ft.clip_eps_base is None else ft.clip_eps_base
+    return Learner(
+        procs=procs,
+        device=device,
+        planner_params=planner_params,
+        critic=critic,
+        critic_params=critic_params,
+        critic_keys=list(parts.critic_keys),
+        optimizers=optimizers,
         clip_eps=obj.denoising_clip_schedule(n_ft, ft.clip_eps, base, ft.clip_eps_rate).to(device),
         step_weights=obj.denoising_discount(n_ft, ft.gamma_denoising).to(device),
         log_prob_scale=1.0 / chain.log_prob_dims if ft.logprob_reduction == "mean" else 1.0,
-        tasks=tasks, env_tasks=env_tasks, task_envs=envs_by_task(env_tasks),
-        planner_params=planner_params, critic=critic, critic_params=critic_params,
-        critic_keys=list(parts.critic_keys), optimizers=optimizers,
-        return_scaler=TaskReturnScalers(tasks, ft.gamma) if ft.running_reward_scale else None,
-        target=(
-            TaskTargetBuffers(tasks, ft.target_size, obs_shapes, chain_shape[1:]) if ft.uses_target_buffer
-            else None
-        ),
-        reg_batch_size=reg_batch_size,
-        pretrain_batches=(
-            _pretrain_batches(ft, pcfg, cfg.seed + procs.rank, preprocessor, obs_keys, reg_batch_size)
-            if ft.reg == "pretrain" else None
-        ),
-        n_steps=n_steps, make_train_envs=make_train_envs, make_env=make_env, train_env=train_env,
-        storage=RolloutStorage.allocate(n_steps, ft.n_envs, obs_shapes, chain_shape, n_ft),
-    )  # fmt: skip
-    try:
-        if resumed_from is not None:
-            checkpoint.restore_run(run, resumed_from)
-        if procs.is_main:
-            run.metrics = MetricsLog(
-                run.output_dir / checkpoint.METRICS_CSV,
-                resume_iteration=run.counters.iteration if resumed_from is not None else None,
-                extra_columns=per_task_metric_columns(tasks),
-            )
-    except BaseException:
-        run.close()
-        raise
-    return run
+    )
+
+
+def _resume_and_log(run: FinetuneRun) -> None:
+    """On resume, the checkpoint's training state into the run; then metrics.csv (main process)."""
+    resumed = run.resumed_from is not None
+    if resumed:
+        learner = run.learner
+        run.counters = checkpoint.restore_state(
+            run.resumed_from, run.procs.rank, learner.optimizers, run.chain.frozen, learner.critic,
+            run.target, run.return_scaler,
+        )  # fmt: skip
+    if run.procs.is_main:
+        run.metrics = MetricsLog(
+            run.output_dir / METRICS_CSV,
+            resume_iteration=run.counters.iteration if resumed else None,
+            extra_columns=per_task_metric_columns(run.tasks),
+        )
 
 
 def _log_prob_mask(ft: FinetuneConfig, pcfg, executed: slice, device: torch.device) -> torch.Tensor | None:

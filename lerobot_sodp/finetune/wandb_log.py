@@ -1,9 +1,10 @@
 """Live logging of a fine-tune through LeRobot's own wandb logger, as lerobot-train does it.
 
 Every metrics row goes to wandb at its env step: the evaluation columns under `eval/`, the rest under
-`train/`. At each evaluation one deterministic episode of the first task is filmed in-process and sent as
-the `eval/video` (LeRobot's logger has one video key), and each checkpoint is sent as a model artifact
-(unless `--wandb.disable_artifact=true`).
+`train/`. At each evaluation the first deterministic evaluation episode of the first task is filmed
+in-process (`film_episode`, through the evaluations' own episode loop) and sent as the `eval/video`
+(LeRobot's logger has one video key), and each checkpoint is sent as a model artifact (unless
+`--wandb.disable_artifact=true`).
 """
 
 from __future__ import annotations
@@ -11,17 +12,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+import gymnasium as gym
 import torch
 
+from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.chunk_env import make_chunk_vector_env
+from lerobot_sodp.envs.split_calls import SplitVectorEnv
 from lerobot_sodp.finetune.checkpoint import config_record
-
-if TYPE_CHECKING:
-    from lerobot_sodp.finetune.run import FinetuneRun
+from lerobot_sodp.finetune.evaluation import play_round
+from lerobot_sodp.finetune.paths import VIDEOS_DIR, eval_video_file
+from lerobot_sodp.policy_inputs import ObservationAdapter
 
 EVAL_PREFIX = "eval_"
-VIDEOS_DIR = "eval_videos"
 
 
 @dataclass
@@ -49,12 +52,12 @@ class _LoggerView:
 class WandbSink:
     """Sends a fine-tune's rows, evaluation videos and checkpoints to wandb (main process only)."""
 
-    def __init__(self, run: FinetuneRun):
+    def __init__(self, cfg, output_dir: Path, resumed: bool):
         from lerobot.common.wandb_utils import WandBLogger
 
         # A run that starts over (--resume=true before any checkpoint) is a new wandb run.
-        self.logger = WandBLogger(_LoggerView(run.cfg, resume=run.resumed_from is not None))
-        self.videos_dir = run.output_dir / VIDEOS_DIR
+        self.logger = WandBLogger(_LoggerView(cfg, resume=resumed))
+        self.videos_dir = Path(output_dir) / VIDEOS_DIR
 
     def log_row(self, row: dict, step: int) -> None:
         train, evaluation = {}, {}
@@ -69,16 +72,13 @@ class WandbSink:
         if evaluation:
             self.logger.log_dict(evaluation, step=step, mode="eval")
 
-    def log_eval_video(self, run: FinetuneRun, step: int) -> Path:
-        """Film one deterministic episode of the first task and send it; returns the mp4."""
+    def log_eval_video(self, frames: list, fps: int, step: int) -> Path:
+        """Write a filmed episode (`film_episode`) and send it; returns the mp4."""
         from lerobot.utils.io_utils import write_video
 
-        from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
-
         self.videos_dir.mkdir(parents=True, exist_ok=True)
-        path = self.videos_dir / f"eval_{step:09d}.mp4"
-        frames = film_episode(run, run.tasks[0], seed=run.cfg.seed + EVAL_SEED_OFFSET)
-        write_video(path, frames, fps=run.env_cfg.fps)
+        path = self.videos_dir / eval_video_file(step)
+        write_video(path, frames, fps=fps)
         self.logger.log_video(str(path), step, mode="eval")
         return path
 
@@ -91,29 +91,48 @@ class WandbSink:
         wandb.finish()
 
 
-def make_sink(run: FinetuneRun) -> WandbSink | None:
+def make_sink(cfg, output_dir: Path, resumed: bool, is_main: bool) -> WandbSink | None:
     """The wandb sink of this run's main process when `--wandb.enable=true`, else None."""
-    wb = run.cfg.wandb
-    return WandbSink(run) if wb.enable and wb.project and run.procs.is_main else None
+    wb = cfg.wandb
+    return WandbSink(cfg, output_dir, resumed) if wb.enable and wb.project and is_main else None
+
+
+class FrameRecorder(gym.Wrapper):
+    """Renders after every reset and env step: `episodes[i]` holds the frames of the i-th episode."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.episodes: list[list] = []
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self.episodes.append([self.env.render()])
+        return out
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.episodes[-1].append(self.env.render())
+        return out
 
 
 @torch.no_grad()
-def film_episode(run: FinetuneRun, task: str, seed: int) -> list:
-    """One episode of `task` in an in-process env, with the policy's own action queue (as lerobot-eval
-    runs it), rendered at every env step."""
-    env = run.env_cfg.make_single_env(task)
+def film_episode(
+    env_cfg: FinetuneEnvConfig, task: str, policy, adapter: ObservationAdapter, postprocessor, seed: int
+) -> list:
+    """One deterministic episode of `task` played as the evaluations play theirs (`play_round`: env seed
+    `seed`, the chunks' noise from a generator seeded with it), in an in-process env rendered at every env
+    step. It draws nothing from the global RNG, so filming leaves the run's numbers as they are."""
+    recorders: list[FrameRecorder] = []
+
+    def make_recorded() -> gym.Env:
+        recorders.append(FrameRecorder(env_cfg.make_single_env(task)))
+        return recorders[-1]
+
+    cfg = policy.config
+    vec = SplitVectorEnv(make_chunk_vector_env([make_recorded], cfg.n_obs_steps, cfg.n_action_steps, False))
     try:
-        run.policy.reset()
-        obs, _ = env.reset(seed=seed)
-        frames = [env.render()]
-        for _ in range(run.env_cfg.episode_length):
-            batch = run.adapter({k: v[None] for k, v in obs.items()})
-            action = run.postprocessor(run.policy.select_action(batch))
-            obs, _, terminated, truncated, _ = env.step(action[0].cpu().numpy())
-            frames.append(env.render())
-            if terminated or truncated:
-                break
-        return frames
+        play_round(vec, policy, adapter, postprocessor, seed, timeout=None)
     finally:
-        env.close()
-        run.policy.reset()
+        vec.close()
+        policy.reset()
+    return recorders[0].episodes[0]

@@ -64,8 +64,8 @@ The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-finetune --po
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
     from lerobot_sodp.finetune import hub
-    from lerobot_sodp.finetune.paths import METRICS_CSV, pretrained_dir
     from lerobot_sodp.finetune.metrics import read_metrics
+    from lerobot_sodp.finetune.paths import METRICS_CSV, pretrained_dir
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
     card = hub.model_card(
@@ -90,8 +90,8 @@ def env_steps_used(row: dict) -> int:
 def final_summary(cfg: FinetunePipelineConfig, checkpoint: Path) -> str:
     """One line read back from the run folder: env steps used, the last evaluation's success with its
     episode count and standard error, the checkpoint to give lerobot-eval."""
-    from lerobot_sodp.finetune.paths import METRICS_CSV, last_checkpoint_dir
     from lerobot_sodp.finetune.metrics import read_metrics
+    from lerobot_sodp.finetune.paths import METRICS_CSV, last_checkpoint_dir
 
     rows = read_metrics(Path(cfg.output_dir) / METRICS_CSV)
     last_link = last_checkpoint_dir(Path(cfg.output_dir))  # the name lerobot-eval is given in the README
@@ -116,13 +116,28 @@ def _parse(cfg: FinetunePipelineConfig) -> FinetunePipelineConfig:
     return cfg
 
 
+_UNJUDGED = object()
+
+
+def start_run(cfg: FinetunePipelineConfig, resumed_from=_UNJUDGED):
+    """This process's settings (threads, denormals, seeds: `finetune.process`), then the run built from
+    `cfg` and `checkpoint.check_start`'s answer (asked here unless given)."""
+    from lerobot_sodp.finetune.process import configure_process, open_processes
+    from lerobot_sodp.finetune.run import build_run
+
+    if resumed_from is _UNJUDGED:
+        resumed_from = check_start(cfg)
+    procs = open_processes(cfg.policy.device)
+    configure_process(cfg.finetune, cfg.seed, procs.rank)
+    return build_run(cfg, procs, resumed_from)
+
+
 def finetune(cfg: FinetunePipelineConfig, resumed_from: Path | None) -> Path | None:
     """Build the run (from `checkpoint.check_start`'s answer), train it, push and summarise it."""
-    from lerobot_sodp.finetune.run import build_run
     from lerobot_sodp.finetune.trainer import train
 
     with one_line_errors(PROG):
-        run = build_run(cfg, resumed_from=resumed_from)
+        run = start_run(cfg, resumed_from)
     warning = single_process_cpu_launch_warning(run.procs.world)
     if warning:
         logging.warning(warning)

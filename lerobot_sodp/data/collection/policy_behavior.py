@@ -1,7 +1,8 @@
 """`--behavior=policy`: any LeRobot checkpoint acting in our envs, with its own pre/post-processors.
 
-Observations go through the same path as in lerobot-eval (`preprocess_observation`, then the policy's
-preprocessor), so a checkpoint that lerobot-eval can run can record data here.
+Observations go through the same path as in lerobot-eval (`lerobot_sodp.policy_inputs.ObservationAdapter`:
+`preprocess_observation`, then the policy's preprocessor), so a checkpoint that lerobot-eval can run can
+record data here.
 """
 
 from __future__ import annotations
@@ -9,23 +10,26 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from lerobot_sodp.policy_inputs import ObservationAdapter
+
 
 class PolicyAct:
     """Action function for `collectors.rollout`; `reset()` clears the policy's queues between episodes."""
 
     def __init__(self, policy, preprocessor, postprocessor, task: str):
-        self.policy, self.pre, self.post, self.task = policy, preprocessor, postprocessor, task
+        self.policy, self.post, self.task = policy, postprocessor, task
+        self.adapter = ObservationAdapter(preprocessor)
 
     def reset(self) -> None:
         self.policy.reset()
 
     def __call__(self, env: gym.Env, obs: dict) -> np.ndarray:
         import torch
-        from lerobot.envs.utils import preprocess_observation
 
-        batch = preprocess_observation({k: np.asarray(v)[None] for k, v in obs.items() if k != "pixels"})
-        batch["task"] = [getattr(env, "task_description", self.task)]
-        batch = self.pre(batch)
+        batch = self.adapter(
+            {k: np.asarray(v)[None] for k, v in obs.items() if k != "pixels"},
+            task=[getattr(env, "task_description", self.task)],
+        )
         with torch.inference_mode():
             action = self.policy.select_action(batch)
         action = self.post(action)
