@@ -24,8 +24,8 @@ from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.envs.split_calls import SplitVectorEnv
 from lerobot_sodp.envs.vector import make_eval_envs
 from lerobot_sodp.finetune.evaluation import chunk_noise, evaluate_policy
-from lerobot_sodp.finetune.rollout import ObservationAdapter
 from lerobot_sodp.finetune.run import _make_env
+from lerobot_sodp.policy_inputs import ObservationAdapter
 
 
 def load(policy_path: str, ddim_steps: int | None):

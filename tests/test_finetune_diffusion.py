@@ -29,7 +29,7 @@ from lerobot_sodp.constants import ACTION, NEXT_REWARD, OBS_ENV_STATE, OBS_STATE
 from lerobot_sodp.envs.vector import make_eval_envs
 from lerobot_sodp.finetune.chain import ChainSampler, FineTunedChain
 from lerobot_sodp.finetune.checkpoint import check_start
-from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
+from lerobot_sodp.finetune.evaluation import eval_seed
 from lerobot_sodp.finetune.lerobot_diffusion import DiffusionDenoiser
 from lerobot_sodp.finetune.metrics import read_metrics
 
@@ -228,7 +228,7 @@ def test_a_finetuned_diffusion_policy_stays_lerobots_and_lerobot_eval_agrees(tmp
     # every loop here, as the fine-tuner's --finetune.torch_threads=1)
     torch.set_num_threads(1)
     ours, n = float(rows[-1]["eval_success_rate"]), int(rows[-1]["eval_episodes"])
-    seed = FT_SEED + EVAL_SEED_OFFSET
+    seed = eval_seed(FT_SEED)
     pre, post = make_pre_post_processors(tuned.config, pretrained_path=model)
     with in_loop_noise(tuned, 4, range(seed, seed + n, 4)):
         info = library_eval(tuned.eval(), pre, post, n, seed, return_episode_data=True)

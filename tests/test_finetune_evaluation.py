@@ -11,7 +11,7 @@ from lerobot.scripts.lerobot_eval import eval_policy
 
 from eval.eval_noise import in_loop_noise
 from lerobot_sodp.envs.vector import make_eval_envs
-from lerobot_sodp.finetune.evaluation import EVAL_SEED_OFFSET
+from lerobot_sodp.finetune.evaluation import eval_seed
 from lerobot_sodp.finetune.trainer import evaluate
 from lerobot_sodp.scripts.finetune import start_run
 
@@ -26,7 +26,7 @@ def test_in_loop_evaluation_scores_what_lerobot_eval_scores_on_the_same_noise(pr
     run = start_run(cfg)
     try:
         in_loop = evaluate(run)
-        policy, n_envs, seed = run.policy, 4, cfg.seed + EVAL_SEED_OFFSET
+        policy, n_envs, seed = run.policy, 4, eval_seed(cfg.seed)
         env = make_eval_envs(cfg.env, n_envs, use_async=False)[cfg.env.task_names()[0]][0]
         env_pre, env_post = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=policy.config)
         # the in-loop noise: a generator seeded with each round's first episode seed, one draw per chunk
