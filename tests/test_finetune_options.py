@@ -12,12 +12,12 @@ from helpers import HUNG_WORKER_S, make_cfg
 from torch import nn
 
 from lerobot_sodp.finetune import objectives as obj
+from lerobot_sodp.finetune import trainer as trainer_loop
 from lerobot_sodp.finetune.advantages import critic_values
 from lerobot_sodp.finetune.run import FinetuneRun
 from lerobot_sodp.finetune.trainer import (
     add_successes,
     compute_advantages,
-    evaluate,
     iterate,
     regulariser_data,
     rollout,
@@ -218,7 +218,7 @@ def test_n_eval_envs_sets_the_evaluation_envs(pretrained, tmp_path, n_eval_envs,
     first step of each episode."""
     with finetuner(pretrained, tmp_path / "run", reg="none", n_eval_episodes=2, n_eval_envs=n_eval_envs,
                    env_kwargs={"success_distance": reach}) as trainer:  # fmt: skip
-        result = evaluate(trainer)
+        result = trainer_loop.evaluate(trainer)
         assert trainer.eval_env.num_envs == envs and len(trainer.eval_env_tasks) == envs
     assert result["eval_episodes"] == 2 and result["eval_success_rate"] == (1.0 if reach else 0.0)
     assert (result["eval_return"] > -reach) if reach else (result["eval_return"] < 0)
