@@ -5,6 +5,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from helpers import make_cfg
 from lerobot.configs.default import WandBConfig
 
@@ -93,3 +94,23 @@ def test_wandb_stays_off_unless_enabled(pretrained, tmp_path, monkeypatch):
     finally:
         run.close()
     assert not (tmp_path / "run" / "wandb").exists() and not (tmp_path / "run" / "eval_videos").exists()
+
+
+def test_the_filmed_episode_is_a_whole_episode_played_as_the_evaluations_play(pretrained, tmp_path):
+    """`film_episode` renders the reset and every env step of one episode (the episode length + 1 frames
+    when it runs to its time limit), through the evaluations' episode loop, and leaves the global RNG
+    alone, so a run with wandb on computes what it computes with wandb off."""
+    from lerobot_sodp.finetune.evaluation import eval_seed
+    from lerobot_sodp.finetune.wandb_log import film_episode
+    from lerobot_sodp.scripts.finetune import start_run
+
+    cfg = make_cfg(pretrained, tmp_path / "run", env_kwargs={"success_distance": 0.0})
+    run = start_run(cfg)
+    try:
+        rng = torch.random.get_rng_state()
+        args = (run.env_cfg, run.tasks[0], run.policy, run.adapter, run.postprocessor, eval_seed(cfg.seed))
+        frames = film_episode(*args)
+        assert torch.equal(torch.random.get_rng_state(), rng)
+    finally:
+        run.close()
+    assert len(frames) == 8 + 1 and frames[0].shape == (8, 8, 3)  # the toy env's frames
