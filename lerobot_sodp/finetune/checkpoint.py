@@ -50,6 +50,7 @@ from lerobot_sodp.finetune.paths import (
     rank_state_file,
     training_state_dir,
 )
+from lerobot_sodp.outputs import refuse_existing
 
 logger = logging.getLogger(__name__)
 
@@ -74,11 +75,8 @@ def resume_point(output_dir: Path, resume: bool) -> Path | None:
             raise FileNotFoundError(f"--resume=true but {out}/checkpoints/last does not exist.")
         logger.warning(f"--resume=true: {out} has no checkpoint yet; the run starts from the beginning.")
         return None
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(
-            f"--output_dir={out} exists and is not empty; pass --resume=true to continue that run "
-            "or choose a new folder."
-        )
+    refuse_existing(out, label="--output_dir=", flag="--resume=true", to="continue that run",
+                    alternative="choose a new folder", empty_dir_ok=True)  # fmt: skip
     return None
 
 
