@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from eval.reproduce_lib.ledger import commit_path
+from lerobot_sodp.data.writing.staging import move_into_place, remove_stale_staging, staging_dir
 
 BIN = Path(sys.executable).parent
 RESULTS = Path(__file__).resolve().parent / "results" / "sac_learning_check"
@@ -65,12 +66,13 @@ def keep(args, train_freq: int, task: str, seed: int) -> Path:
     into place, so a half-copied run never counts as finished)."""
     source = run_dir(args.output_dir, args.backend, train_freq, task, seed)
     target = run_dir(args.results_dir, args.backend, train_freq, task, seed)
-    tmp = target.with_name(target.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(target)
+    tmp = staging_dir(target)
+    tmp.mkdir()
     for name in compact_files(task):
         shutil.copy2(source / name, tmp / name)
-    tmp.replace(target)
+    move_into_place(tmp, target)
     if args.commit:
         commit_path(target, f"SAC learning check: {args.backend} train_freq {train_freq}, {task} seed {seed}")
     return target

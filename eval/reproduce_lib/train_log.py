@@ -11,6 +11,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from eval.reproduce_lib.ledger import LOG_TAIL
+
 LINE = re.compile(r"\bstep:(?P<step>[\d.]+)(?P<unit>[KMB]?)\b.*?\bloss:(?P<loss>[-\d.e+]+)")
 UNITS = {"": 1, "K": 1_000, "M": 1_000_000, "B": 1_000_000_000}
 FLAT_TOLERANCE = 0.03
@@ -39,7 +41,7 @@ def flattening(curve: list[tuple[int, float]], tolerance: float = FLAT_TOLERANCE
 
 def step_log(folder: Path) -> str:
     """A finished step's log: the whole of it in its work folder, else the ledger's kept tail."""
-    for name in ("log.txt", "log_tail.txt"):
+    for name in ("log.txt", LOG_TAIL):
         if (folder / name).exists():
             return (folder / name).read_text(errors="replace")
     return ""
