@@ -30,7 +30,8 @@ sysdeps:
 
 # Find a Python >= 3.12, < 3.14: python3.12 / python3.13 on PATH (pyenv shims that refuse to run are
 # skipped), then pyenv-installed versions. Builds .venv and installs the project editable with the dev and ray
-# extras (the test suite runs the Ray executor of `python -m eval.reproduce` on a local instance).
+# extras (the test suite runs the Ray executor of `python -m eval.reproduce` on a local instance) and PushT
+# (the pusht extra, then gym-pusht without its opencv-python: pyproject.toml says why).
 $(STAMP): pyproject.toml | sysdeps
 	@set -e; \
 	ok() { "$$1" -c 'import sys; sys.exit(0 if (3, 12) <= sys.version_info[:2] < (3, 14) else 1)' >/dev/null 2>&1; }; \
@@ -51,7 +52,8 @@ $(STAMP): pyproject.toml | sysdeps
 	fi; \
 	if [ "$$py" != "$(PY)" ]; then echo "building $(VENV) with $$py"; "$$py" -m venv "$(VENV)"; fi; \
 	"$(PY)" -m pip install -q --upgrade pip; \
-	"$(PY)" -m pip install -q -e '.[dev,ray]'; \
+	"$(PY)" -m pip install -q -e '.[dev,ray,pusht]'; \
+	"$(PY)" -m pip install -q --no-deps 'gym-pusht>=0.1.5,<0.2'; \
 	touch "$(STAMP)"
 
 demo: $(STAMP) sysdeps

@@ -18,7 +18,7 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_sodp.compat import check_planner_fits_dataset
 from lerobot_sodp.config_loading import load_policy_config
-from lerobot_sodp.envs.base import require_finetune_env
+from lerobot_sodp.envs.base import task_suite
 from lerobot_sodp.finetune.paths import last_checkpoint_dir, pretrained_dir
 from lerobot_sodp.finetune.policies import policy_kind
 from lerobot_sodp.finetune.precision import PRECISIONS
@@ -372,7 +372,7 @@ class FinetunePipelineConfig:
         """Refuse a config that cannot run (the run folder is `checkpoint.resume_point`'s to judge)."""
         if self.policy is None or getattr(self.policy, "pretrained_path", None) is None:
             raise ValueError("Give the pre-trained policy with --policy.path=<checkpoint folder or Hub id>.")
-        tasks = require_finetune_env(self.env).task_names()  # an unknown task name fails here
+        tasks = task_suite(self.env).task_names()  # an unknown task name fails here
         if len(set(tasks)) != len(tasks):
             raise ValueError(f"--env.task names a task more than once: {tasks}")
         assign_tasks(tasks, self.finetune.n_envs)  # every task needs an env

@@ -20,7 +20,7 @@ import torch
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_sodp.constants import ACTION
-from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.base import TaskSuite, task_suite
 from lerobot_sodp.envs.chunk_env import make_chunk_vector_env
 from lerobot_sodp.envs.split_calls import EnvGroups, SplitVectorEnv
 from lerobot_sodp.finetune import checkpoint
@@ -47,7 +47,7 @@ logger = logging.getLogger(__name__)
 class FinetuneRun:
     cfg: FinetunePipelineConfig  # the run's own copy (policy device and chain steps resolved)
     ft: FinetuneConfig
-    env_cfg: FinetuneEnvConfig
+    env_cfg: TaskSuite
     procs: Processes
     device: torch.device
     output_dir: Path
@@ -105,18 +105,19 @@ def build_run(cfg: FinetunePipelineConfig, procs: Processes, resumed_from: Path 
     pcfg = parts.policy.config
     obs_keys = parts.observation_keys
     obs_shapes = {k: (pcfg.n_obs_steps, *pcfg.input_features[k].shape) for k in obs_keys}
-    tasks = cfg.env.task_names()
+    suite = task_suite(cfg.env)
+    tasks = suite.task_names()
     env_tasks = assign_tasks(tasks, ft.n_envs)  # env i runs env_tasks[i] (round-robin)
     learner = _learner(cfg, parts, chain, obs_shapes, procs)
     # Chunks per regulariser batch: by default as many as a PPO minibatch's pairs come from.
     reg_batch_size = ft.reg_batch_size or max(1, ft.minibatch_size // len(chain.ft_indices))
-    make_env = functools.partial(_make_env, cfg.env, pcfg, ft.async_envs)
+    make_env = functools.partial(_make_env, suite, pcfg, ft.async_envs)
     make_train_envs = functools.partial(_make_train_envs, make_env, env_tasks, ft)
-    n_steps = ft.n_steps or math.ceil(cfg.env.episode_length / pcfg.n_action_steps)
+    n_steps = ft.n_steps or math.ceil(suite.episode_length / pcfg.n_action_steps)
     chain_shape = (chain.num_steps + 1, *parts.denoiser.chunk_shape)
     train_env = make_train_envs()
     run = FinetuneRun(
-        cfg=cfg, ft=ft, env_cfg=cfg.env, procs=procs, device=device, output_dir=Path(cfg.output_dir),
+        cfg=cfg, ft=ft, env_cfg=suite, procs=procs, device=device, output_dir=Path(cfg.output_dir),
         resumed_from=resumed_from, policy=parts.policy, parts=parts, preprocessor=preprocessor,
         postprocessor=postprocessor, adapter=ObservationAdapter(preprocessor, obs_keys), chain=chain,
         precision=chain.precision, obs_shapes=obs_shapes, tasks=tasks, env_tasks=env_tasks,
@@ -243,7 +244,7 @@ def _log_prob_mask(ft: FinetuneConfig, pcfg, executed: slice, device: torch.devi
     return mask.to(device)
 
 
-def _make_env(env_cfg: FinetuneEnvConfig, pcfg, use_async: bool, tasks: list[str],
+def _make_env(env_cfg: TaskSuite, pcfg, use_async: bool, tasks: list[str],
               terminate_on_success: bool | None = None):  # fmt: skip
     """A vector env whose env i runs tasks[i]. `terminate_on_success`: None keeps the env config's choice
     (evaluation)."""

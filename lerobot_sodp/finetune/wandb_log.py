@@ -16,7 +16,7 @@ from pathlib import Path
 import gymnasium as gym
 import torch
 
-from lerobot_sodp.envs.base import FinetuneEnvConfig
+from lerobot_sodp.envs.base import TaskSuite
 from lerobot_sodp.envs.chunk_env import make_chunk_vector_env
 from lerobot_sodp.envs.split_calls import SplitVectorEnv
 from lerobot_sodp.finetune.checkpoint import config_record
@@ -117,7 +117,7 @@ class FrameRecorder(gym.Wrapper):
 
 @torch.no_grad()
 def film_episode(
-    env_cfg: FinetuneEnvConfig, task: str, policy, adapter: ObservationAdapter, postprocessor, seed: int
+    env_cfg: TaskSuite, task: str, policy, adapter: ObservationAdapter, postprocessor, seed: int
 ) -> list:
     """One deterministic episode of `task` played as the evaluations play theirs (`play_round`: env seed
     `seed`, the chunks' noise from a generator seeded with it), in an in-process env rendered at every env

@@ -29,12 +29,14 @@ from lerobot_sodp.config_loading import load_policy_config
 from lerobot_sodp.data.collection.sac import RunSchedule, SACSettings
 from lerobot_sodp.data.collection.sac_backends import SAC_BACKENDS, limit_to_one_cpu_thread
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
+from lerobot_sodp.envs.base import task_suite
 from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
 from lerobot_sodp.scripts._help import help_requested, print_help
 
 logger = logging.getLogger("lerobot_sodp.collect")
 
 BEHAVIORS = ("sac", "scripted", "random", "policy")
+SAC_ENVS = ("metaworld_state", "adroit")
 
 
 @dataclass
@@ -92,18 +94,19 @@ class SACConfig:
 
 @dataclass
 class CollectConfig(DatasetOutputConfig):
-    # Env to collect in (--env.type=metaworld_state, the default, or adroit); --env.task: a task, a comma
-    # list, mt10 or mt50.
+    # Env to collect in (--env.type=metaworld_state, the default, adroit, or LeRobot's pusht with
+    # --env.obs_type=environment_state_agent_pos); --env.task: a task, a comma list, mt10 or mt50.
     env: EnvConfig = field(default_factory=MetaworldStateEnvConfig)
-    # Who acts: sac (train SAC, save its replay buffer), scripted (Meta-World expert + noise), random,
-    # policy (a LeRobot checkpoint given by --policy.path).
+    # Who acts: sac (train SAC, save its replay buffer), scripted (Meta-World's expert or our PushT pusher,
+    # plus noise), random, policy (a LeRobot checkpoint given by --policy.path).
     behavior: str = "scripted"
     # Episodes per task (scripted, random, policy).
     n_episodes: int = 10
     # Base seed: episode j of task i resets with seed + i * n_episodes + j (no two episodes share a seed);
     # SAC trains task i with seed + i.
     seed: int = 0
-    # scripted: std of the Gaussian noise added to the expert's action.
+    # scripted: std of the Gaussian noise added to the expert's action, as a fraction of the action range's
+    # half-width (Meta-World: [-1, 1]; PushT: [0, 512] pixels).
     noise: float = 0.1
     # scripted: probability of replacing the expert's action by a uniform random one.
     random_action_prob: float = 0.0
@@ -136,6 +139,9 @@ class CollectConfig(DatasetOutputConfig):
         if self.noise < 0:
             raise ValueError(f"--noise must be >= 0, got {self.noise}")
         self.sac.validate()
+        if self.behavior == "sac" and self.env.type not in SAC_ENVS:
+            envs = " or ".join(SAC_ENVS)
+            raise ValueError(f"--behavior=sac trains on --env.type={envs}, not --env.type={self.env.type}")
         if self.resume and self.behavior != "sac":
             raise ValueError(f"--resume=true is for --behavior=sac runs, not --behavior={self.behavior}")
 
@@ -179,6 +185,8 @@ def _behavior_factory(cfg: CollectConfig):
 
     if cfg.behavior == "random":
         return lambda task, seed: collectors.random_behavior(seed)
+    if cfg.behavior == "scripted" and cfg.env.type == "pusht":
+        return lambda task, seed: collectors.pusht_scripted_behavior(cfg.noise, cfg.random_action_prob, seed)
     if cfg.behavior == "scripted":
         return lambda task, seed: collectors.scripted_behavior(task, cfg.noise, cfg.random_action_prob, seed)
     from lerobot_sodp.data.collection.policy_behavior import policy_behavior
@@ -191,8 +199,9 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     from lerobot_sodp.data.collection.collectors import collect_episodes, env_features
 
     cfg.refuse_existing_root()  # before the slow rollouts (DatasetOutputConfig raises a UsageError)
-    tasks = cfg.env.task_names()
-    probe = cfg.env.make_single_env(tasks[0])
+    suite = task_suite(cfg.env)
+    tasks = suite.task_names()
+    probe = suite.make_single_env(tasks[0])
     features = env_features(probe)
     probe.close()
     provenance = {
@@ -209,9 +218,9 @@ def collect_dataset(cfg: CollectConfig) -> Path:
     if cfg.behavior == "policy":
         provenance["policy_path"] = str(cfg.policy.pretrained_path)
     episodes = collect_episodes(
-        cfg.env.make_single_env, tasks, _behavior_factory(cfg), cfg.n_episodes, cfg.seed, cfg.progress
+        suite.make_single_env, tasks, _behavior_factory(cfg), cfg.n_episodes, cfg.seed, cfg.progress
     )
-    return cfg.write(episodes, fps=cfg.env.fps, features=features, provenance=provenance, show_progress=False)
+    return cfg.write(episodes, fps=suite.fps, features=features, provenance=provenance, show_progress=False)
 
 
 PROG = "lerobot-sodp-collect"
@@ -224,7 +233,8 @@ LeRobotDataset of a behaviour's episodes.
 
 The flags a collection needs:
   --behavior=sac|scripted|random|policy  who acts (policy: --policy.path=CHECKPOINT)
-  --env.type=metaworld_state|adroit  the env (default metaworld_state)
+  --env.type=metaworld_state|adroit|pusht  the env (default metaworld_state; pusht: LeRobot's, with
+                                   --env.obs_type=environment_state_agent_pos)
   --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list, mt10 or mt50;
                                    adroit: door | hammer | pen
   --n_episodes=N                   episodes per task (scripted, random, policy)

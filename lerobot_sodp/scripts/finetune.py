@@ -46,7 +46,8 @@ RL fine-tuning of a pre-trained {policy_types} policy (PPO over the denoising ch
 
 The flags a run needs:
   --policy.path=DIR|HUB_ID         the pre-trained policy: a checkpoint's pretrained_model folder or a Hub id
-  --env.type=metaworld_state|adroit  the env to fine-tune in
+  --env.type=metaworld_state|adroit|pusht  the env to fine-tune in (pusht: LeRobot's, with
+                                   --env.obs_type=environment_state_agent_pos)
   --env.task=TASK                  metaworld_state: an MT50 task (reach-v3), a comma list or mt10;
                                    adroit: door | hammer | pen
   --policy.device=cpu|cuda         where the planner runs (default: the checkpoint's)
@@ -63,6 +64,7 @@ The policy's flags (--policy.*, SODPConfig's fields): lerobot-sodp-finetune --po
 
 
 def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
+    from lerobot_sodp.envs.base import task_suite
     from lerobot_sodp.finetune import hub
     from lerobot_sodp.finetune.metrics import read_metrics
     from lerobot_sodp.finetune.paths import METRICS_CSV, pretrained_dir
@@ -72,7 +74,7 @@ def push_final(cfg: FinetunePipelineConfig, checkpoint_dir: Path) -> str:
         cfg.repo_id,
         base_model=str(cfg.policy.pretrained_path),
         env_type=cfg.env.type,
-        task=cfg.env.task_names()[0],
+        task=task_suite(cfg.env).task_names()[0],
         metrics=rows[-1] if rows else None,
         policy_type=cfg.policy.type,
     )

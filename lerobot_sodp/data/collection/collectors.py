@@ -98,27 +98,47 @@ def random_behavior(seed: int) -> ActFn:
     return act
 
 
-def scripted_behavior(task: str, noise: float, random_action_prob: float, seed: int) -> ActFn:
-    """Meta-World's scripted expert for `task`, plus Gaussian noise (std `noise`) and, with probability
+class NoisyExpert:
+    """An expert's action for the env's state vector, plus Gaussian noise of std `noise` times the action
+    range's half-width (Meta-World's range is [-1, 1], PushT's [0, 512] pixels) and, with probability
     `random_action_prob`, a uniform random action instead; clipped to the action bounds."""
+
+    def __init__(self, expert: Callable[[np.ndarray], np.ndarray], noise: float, random_action_prob: float,
+                 seed: int):  # fmt: skip
+        self.expert, self.noise, self.random_action_prob = expert, noise, random_action_prob
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        """A new episode: an expert that keeps a plan starts a new one."""
+        if hasattr(self.expert, "reset"):
+            self.expert.reset()
+
+    def __call__(self, env: gym.Env, obs: dict) -> np.ndarray:
+        space = env.action_space
+        if self.rng.random() < self.random_action_prob:
+            return self.rng.uniform(space.low, space.high).astype(np.float32)
+        action = np.asarray(self.expert(env.state_vector()), dtype=np.float64)
+        half_range = (np.asarray(space.high, np.float64) - np.asarray(space.low, np.float64)) / 2.0
+        action = action + self.rng.normal(0.0, self.noise, size=action.shape) * half_range
+        return np.clip(action, space.low, space.high).astype(np.float32)
+
+
+def scripted_behavior(task: str, noise: float, random_action_prob: float, seed: int) -> ActFn:
+    """Meta-World's scripted expert for `task`, with noise (see `NoisyExpert`)."""
     from metaworld.policies import ENV_POLICY_MAP
 
     if task not in ENV_POLICY_MAP:
         raise ValueError(
             f"No Meta-World scripted policy for task {task!r}; --behavior=scripted needs a Meta-World task"
         )
-    policy = ENV_POLICY_MAP[task]()
-    rng = np.random.default_rng(seed)
+    return NoisyExpert(ENV_POLICY_MAP[task]().get_action, noise, random_action_prob, seed)
 
-    def act(env: gym.Env, obs: dict) -> np.ndarray:
-        space = env.action_space
-        if rng.random() < random_action_prob:
-            return rng.uniform(space.low, space.high).astype(np.float32)
-        action = np.asarray(policy.get_action(env.state_vector()), dtype=np.float64)
-        action = action + rng.normal(0.0, noise, size=action.shape)
-        return np.clip(action, space.low, space.high).astype(np.float32)
 
-    return act
+def pusht_scripted_behavior(noise: float, random_action_prob: float, seed: int) -> ActFn:
+    """PushT's greedy pusher (`pusht_scripted.ScriptedPusher`), with noise (see `NoisyExpert`)."""
+    from lerobot_sodp.data.collection.pusht_scripted import ScriptedPusher
+
+    return NoisyExpert(ScriptedPusher(), noise, random_action_prob, seed)
 
 
 def episode_seed(seed: int, task_index: int, episode: int, n_episodes: int) -> int:
