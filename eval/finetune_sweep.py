@@ -4,6 +4,11 @@
         --seeds=0,1,2 --arm 'bc=--finetune.reg=bc' --arm 'none=--finetune.reg=none' \
         --arm 'bc_only=--finetune.reg=bc --finetune.objective=bc_only' \
         --results_dir=eval/results/rl_finetune [--total_env_steps=150000] [-- flags for every run]
+    .venv/bin/python -m eval.finetune_sweep --env=pusht --tasks=PushT-v0 --policy_path=CKPT ...
+
+`--env` picks the env of every fine-tune and lerobot-eval (`metaworld_state`, or LeRobot's `pusht` in its
+state mode); `--env_flags` adds env flags to both (`--env_flags=--env.split_state=true`: the observations a
+LeRobot DiffusionPolicy takes on Meta-World).
 
 Each arm is a name and the lerobot-sodp-finetune flags that make it (on top of the flags after `--`); every
 (arm, task, seed) is one fine-tune run and one lerobot-eval of its final checkpoint (deterministic DDIM,
@@ -44,13 +49,28 @@ def run_env() -> dict[str, str]:
     return offline_env(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
+# Per env: the flags of every run, and those of its evaluations only (no video frames rendered on a CPU).
+ENVS = {
+    "metaworld_state": (
+        ["--env.type=metaworld_state"],
+        ["--env.render_size=64", "--env.render_frames=false"],
+    ),
+    "pusht": (["--env.type=pusht", "--env.obs_type=environment_state_agent_pos"], []),
+}
+
+
+def env_flags(args, task: str, evaluation: bool = False) -> list[str]:
+    """`--env.*` flags of a run on `task` (an evaluation's too with `evaluation`)."""
+    every, eval_only = ENVS[args.env]
+    return [*every, f"--env.task={task}", *shlex.split(args.env_flags), *(eval_only if evaluation else [])]
+
+
 def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path) -> Step:
     cmd = [
-        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=metaworld_state",
-        f"--env.task={task}",
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(args, task, evaluation=True),
         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_episodes}",
-        "--eval.use_async_envs=false", "--env.render_size=64", "--env.render_frames=false",
-        "--policy.device=cpu", f"--seed={args.eval_seed}", f"--output_dir={step_dir(work, name) / 'out'}",
+        "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={args.eval_seed}",
+        f"--output_dir={step_dir(work, name) / 'out'}",
     ]  # fmt: skip
     return Step(name, cmd, deps=deps, env=run_env(), meta={"kind": "eval", "task": task})
 
@@ -66,7 +86,7 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
                 out = step_dir(work, name) / "out"
                 cmd = [
                     str(BIN / "lerobot-sodp-finetune"), f"--policy.path={args.policy_path}",
-                    "--env.type=metaworld_state", f"--env.task={task}",
+                    *env_flags(args, task),
                     f"--finetune.total_env_steps={args.total_env_steps}",
                     f"--finetune.n_eval_episodes={args.curve_episodes}",
                     f"--finetune.eval_freq={args.curve_every}", "--finetune.torch_threads=1",
@@ -79,19 +99,36 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
     return steps
 
 
-def success(work: Path, eval_name: str, task: str) -> float | None:
+def eval_metrics(work: Path, eval_name: str, task: str) -> dict | None:
+    """lerobot-eval's metrics of `task`: its group (our multi-task envs group by task), or the only group (a
+    LeRobot env, such as pusht, groups by env type). None until the step has finished."""
     info = step_dir(work, eval_name) / "out" / "eval_info.json"
     if not (read_done(work, eval_name) and info.exists()):
         return None
-    return float(json.loads(info.read_text())["per_group"][task]["pc_success"])
+    groups = json.loads(info.read_text())["per_group"]
+    return groups[task] if task in groups or len(groups) != 1 else next(iter(groups.values()))
+
+
+def success(work: Path, eval_name: str, task: str) -> float | None:
+    metrics = eval_metrics(work, eval_name, task)
+    return None if metrics is None else float(metrics["pc_success"])
+
+
+def max_reward(work: Path, eval_name: str, task: str) -> float | None:
+    """The mean over episodes of each episode's highest reward (PushT's: the T's goal coverage / 0.95, capped
+    at 1), in %."""
+    metrics = eval_metrics(work, eval_name, task)
+    return None if metrics is None else 100 * float(metrics["avg_max_reward"])
 
 
 def collect_results(args, arms: dict[str, list[str]], work: Path) -> dict:
     results: dict = {"pretrained": {}, "arms": {a: {} for a in arms}, "curves": {}, "wall_min": {}}
+    results["max_reward"] = {"pretrained": {}, **{a: {} for a in arms}}
     for task in args.tasks:
         v = success(work, f"eval_pretrained_{task}", task)
         if v is not None:
             results["pretrained"][task] = [v]
+            results["max_reward"]["pretrained"][task] = [max_reward(work, f"eval_pretrained_{task}", task)]
     for arm in arms:
         for task in args.tasks:
             for seed in args.seeds:
@@ -100,6 +137,7 @@ def collect_results(args, arms: dict[str, list[str]], work: Path) -> dict:
                 if v is None:
                     continue
                 results["arms"][arm].setdefault(task, []).append(v)
+                results["max_reward"][arm].setdefault(task, []).append(max_reward(work, f"eval_{name}", task))
                 rows = read_metrics(step_dir(work, name) / "out" / "metrics.csv")
                 curve = [
                     (int(r["env_steps"]), 100 * float(r["eval_success_rate"]))
@@ -133,6 +171,28 @@ def plot_curves(results: dict, tasks: list[str], out_dir: Path) -> list[Path]:
     return paths
 
 
+def max_reward_section(args, arms: dict[str, list[str]], results: dict) -> list[str]:
+    """PushT's second measure: the average over episodes of each episode's highest coverage reward, per arm,
+    with the same verdicts (its binomial bound is an upper bound for any score in [0, 100])."""
+    table = results["max_reward"]
+    header = ["arm", *args.tasks, "mean"]
+    rows = [[arm, *[fmt_cell(table[arm].get(t)) for t in args.tasks], mean_over_tasks(table[arm], args.tasks)]
+            for arm in ["pretrained", *arms]]  # fmt: skip
+    verdicts = [compare(f"{a} > pre-trained", table[a], table["pretrained"], args.eval_episodes).text
+                for a in arms]  # fmt: skip
+    return [
+        "## Average max reward (%)",
+        "",
+        "Each episode's highest reward (PushT: goal coverage / 0.95, capped at 1), averaged over episodes; "
+        "mean ± std over seeds.",
+        "",
+        md_table(header, rows),
+        "",
+        *[f"- {v}" for v in verdicts],
+        "",
+    ]
+
+
 def write_report(args, arms: dict[str, list[str]], common: list[str], results: dict, out_dir: Path) -> Path:
     tasks = args.tasks
     header = ["arm", *tasks, "mean", "change from pre-trained"]
@@ -161,6 +221,7 @@ def write_report(args, arms: dict[str, list[str]], common: list[str], results: d
         compare(f"{a} > pre-trained", results["arms"][a], pre, args.eval_episodes).text for a in names
     ]
     walls = {a: w for a, w in results["wall_min"].items() if w}
+    coverage = max_reward_section(args, arms, results) if args.env == "pusht" else []
     lines = [
         f"# Fine-tune sweep: {', '.join(names)}",
         "",
@@ -174,6 +235,7 @@ def write_report(args, arms: dict[str, list[str]], common: list[str], results: d
         "",
         *[f"- {v}" for v in verdicts],
         "",
+        *coverage,
         "## Runs",
         "",
         f"Flags of every run: `{' '.join(common) or '(defaults)'}`",
@@ -191,8 +253,8 @@ def write_report(args, arms: dict[str, list[str]], common: list[str], results: d
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+def parse_args(argv: list[str]) -> tuple[argparse.Namespace, dict[str, list[str]], list[str]]:
+    """The sweep's own flags, its arms and the flags after `--` (given to every fine-tune)."""
     common = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
     ap = argparse.ArgumentParser(
@@ -201,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--policy_path", required=True)
+    ap.add_argument("--env", choices=sorted(ENVS), default="metaworld_state")
+    ap.add_argument("--env_flags", default="", help="env flags of every fine-tune and evaluation")
     ap.add_argument("--tasks", required=True, type=lambda s: [t for t in s.split(",") if t])
     ap.add_argument("--seeds", default="0", type=lambda s: [int(x) for x in s.split(",")])
     ap.add_argument("--arm", action="append", required=True, help="NAME=FLAGS (repeat)")
@@ -213,7 +277,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--report_only", action="store_true")
     args = ap.parse_args(argv)
-    arms = dict(parse_arm(a) for a in args.arm)
+    return args, dict(parse_arm(a) for a in args.arm), common
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, arms, common = parse_args(sys.argv[1:] if argv is None else argv)
     out_dir = args.results_dir
     work = out_dir / "work"
     start = time.time()

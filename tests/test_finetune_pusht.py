@@ -67,11 +67,16 @@ def test_a_diffusion_policy_finetuned_on_pusht_is_scored_as_lerobot_scores_it(tm
         "--finetune.critic_warmup_iterations=0", "--finetune.eval_freq=0",
         f"--finetune.n_eval_episodes={N_EVAL}", f"--finetune.final_eval_episodes={N_EVAL}",
         "--finetune.torch_threads=1", "--finetune.lr=1e-3", "--finetune.target_kl=null",
-        "--policy.device=cpu", f"--seed={FT_SEED}", f"--output_dir={out}",
+        "--finetune.reg=none", "--policy.device=cpu", f"--seed={FT_SEED}", f"--output_dir={out}",
     ])  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(out / "metrics.csv")
-    assert int(rows[-1]["updates"]) > 0 and int(rows[-1]["eval_episodes"]) == N_EVAL
+    # PPO updated the policy (reg=none: no seeding phase) before the final evaluation
+    assert (
+        rows[-1]["phase"] == "train"
+        and rows[-1]["loss_ppo"] != ""
+        and int(rows[-1]["eval_episodes"]) == N_EVAL
+    )
     model = out / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((model / "config.json").read_text())["type"] == "diffusion"
     env_record = json.loads((model / FINETUNE_CONFIG).read_text())["env"]
