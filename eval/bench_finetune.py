@@ -1,7 +1,10 @@
 """Fine-tune throughput vs raw env throughput on the same envs (goal: >= 50%).
 
     .venv/bin/python -m eval.bench_finetune --policy_path=CKPT [--task=reach-v3 --n_envs=8 --iterations=1]
-        [--repeats=3] [--previous]
+        [--repeats=3] [--previous] [--split_state]
+
+`--split_state` runs the env with `--env.split_state=true`, the observations of a LeRobot DiffusionPolicy
+(`--policy_path` to a `type: diffusion` checkpoint).
 
 `--previous` also measures, in the same run and on the same machine, the fine-tuner at its earlier compute
 settings (the planner's own 10 DDIM steps, fp32, 10 epochs, minibatches of 250 chunks x 10 steps), so the
@@ -86,6 +89,7 @@ def main() -> None:
     ap.add_argument("--ddim_steps", type=int, default=None, help="None = the fine-tuner's default")
     ap.add_argument("--precision", default=None, help="auto|fp32|bf16; None = the fine-tuner's default")
     ap.add_argument("--previous", action="store_true", help="also measure the earlier compute settings")
+    ap.add_argument("--split_state", action="store_true", help="--env.split_state=true (a DiffusionPolicy)")
     args = ap.parse_args()
     settings = {"current": {}}
     if args.previous:
@@ -121,6 +125,7 @@ def run(args, overrides: dict) -> tuple[float, float]:
             eval_freq=-1,
             save_freq=0,
             torch_threads=args.torch_threads,
+            split_state=args.split_state,
             **{**cli_settings(args), **overrides},
         )
         try:

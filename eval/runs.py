@@ -137,10 +137,11 @@ def build_planner(work: Path, steps: int = 200) -> Path:
 
 
 def make_finetuner(policy_path: str | Path, task: str, output_dir: Path, *, device: str = "cpu",
-                   seed: int | None = None, **finetune):  # fmt: skip
+                   seed: int | None = None, split_state: bool = False, **finetune):  # fmt: skip
     """The fine-tuner `lerobot-sodp-finetune` runs, built in this process on Meta-World `task` from the
     checkpoint at `policy_path`, with `finetune` as its FinetuneConfig fields (the rest its defaults): the
-    benchmarks time and probe its parts directly."""
+    benchmarks time and probe its parts directly. `split_state`: the env's `--env.split_state` (the
+    observations of a LeRobot DiffusionPolicy)."""
     from lerobot.configs.policies import PreTrainedConfig
 
     import lerobot_sodp  # noqa: F401 (registers the sodp policy type)
@@ -151,7 +152,7 @@ def make_finetuner(policy_path: str | Path, task: str, output_dir: Path, *, devi
     policy = PreTrainedConfig.from_pretrained(policy_path, cli_overrides=[f"--device={device}"])
     policy.pretrained_path = Path(policy_path)
     cfg = FinetunePipelineConfig(
-        env=MetaworldStateEnvConfig(task=task),
+        env=MetaworldStateEnvConfig(task=task, split_state=split_state),
         policy=policy,
         finetune=FinetuneConfig(**finetune),
         output_dir=output_dir,
