@@ -60,6 +60,11 @@ def test_readme_shows_every_budget_flag_it_needs():
             assert any(a.startswith("--eval.n_episodes=") for a in args), command
         if args[0] == "lerobot-sodp-finetune":  # its evaluations are a budget too
             assert any(a.startswith("--finetune.final_eval_episodes=") for a in args), command
+        if args[0] == "lerobot-train" and "--policy.type=diffusion" in args:
+            # DiffusionConfig's default mapping has no ENV entry: environment_state would go in unnormalised
+            flag = "--policy.normalization_mapping="
+            (mapping,) = [a.removeprefix(flag) for a in args if a.startswith(flag)]
+            assert json.loads(mapping).get("ENV") == "MIN_MAX", command
         if args[0] == "lerobot-sodp-train":
             assert any(a.startswith("--steps=") for a in args), command
             assert any(a.startswith("--output_dir=") for a in args), command
@@ -100,8 +105,19 @@ def assert_wrote_its_outputs(args: list[str], cwd: Path, evals_before: set[Path]
         out = cwd / flags["output_dir"]
         if args[0] in ("lerobot-sodp-train", "lerobot-sodp-finetune"):
             assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file(), args
+        if args[0] == "lerobot-train" and "--policy.type=diffusion" in args:
+            assert_normalises_environment_state(out / "checkpoints" / "last" / "pretrained_model")
         else:
             assert any(p.is_file() and p.stat().st_size > 0 for p in out.rglob("*")), args
     if args[0] == "lerobot-eval":
         (new,) = set(cwd.rglob("eval_info.json")) - evals_before
         assert json.loads(new.read_text())["overall"]["n_episodes"] >= 1, args
+
+
+def assert_normalises_environment_state(pretrained: Path) -> None:
+    """The trained policy's preprocessor min-max normalises `observation.environment_state` with the
+    dataset's stats, as it does `observation.state`."""
+    steps = json.loads((pretrained / "policy_preprocessor.json").read_text())["steps"]
+    (normalizer,) = [s for s in steps if s.get("registry_name") == "normalizer_processor"]
+    assert normalizer["config"]["norm_map"].get("ENV") == "MIN_MAX", pretrained
+    assert normalizer["config"]["features"]["observation.environment_state"]["type"] == "ENV", pretrained
