@@ -15,9 +15,13 @@ Each arm is a name and the lerobot-sodp-finetune flags that make it (on top of t
 `--eval_episodes` episodes from a fixed seed), and the pre-trained planner is evaluated on each task the same
 way. Runs are cached steps (eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or
 extended sweep continues where it stopped; at most `--parallel` run at once (each fine-tune uses one learner
-thread plus its env workers). Writes `<results_dir>/results.json`, `report.md` (mean ± std over seeds,
-change from the pre-trained planner, and each pair of arms compared on the mean over tasks with 2-standard-
-error bounds) and `curve_<task>.png` (in-training evaluation success against env steps, mean over seeds).
+thread plus its env workers). Each finished step's compact results (a fine-tune's metrics.csv, an
+evaluation's eval_info.json) are recorded in the ledger `<results_dir>/steps/` (eval/reproduce_lib/ledger.py)
+and, with `--commit`, git-committed at once: a fresh clone of the repository then skips every finished run
+and reports it, and reruns only what had not finished (the checkpoints stay in the work folder). Writes
+`<results_dir>/results.json`, `report.md` (mean ± std over seeds, change from the pre-trained planner, and
+each pair of arms compared on the mean over tasks with 2-standard-error bounds) and `curve_<task>.png`
+(in-training evaluation success against env steps, mean over seeds).
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ import time
 from pathlib import Path
 
 from eval.reproduce_lib.figures import aligned, mean_with_band, success_figure
+from eval.reproduce_lib.ledger import Ledger
 from eval.reproduce_lib.markdown import fmt_cell, md_table, mean_over_tasks
-from eval.reproduce_lib.steps import Step, read_done, run_steps, step_dir
+from eval.reproduce_lib.steps import Step, read_done, run_steps, step_dir, sync_finished
 from eval.reproduce_lib.verdicts import compare
 from eval.runs import BIN, offline_env
 from lerobot_sodp.finetune.metrics import read_metrics
@@ -65,6 +70,11 @@ def env_flags(args, task: str, evaluation: bool = False) -> list[str]:
     return [*every, f"--env.task={task}", *shlex.split(args.env_flags), *(eval_only if evaluation else [])]
 
 
+EVAL_INFO = "out/eval_info.json"
+METRICS = "out/metrics.csv"
+CHECKPOINT = "out/checkpoints/last/pretrained_model/model.safetensors"
+
+
 def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path) -> Step:
     cmd = [
         str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(args, task, evaluation=True),
@@ -72,7 +82,8 @@ def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], wor
         "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={args.eval_seed}",
         f"--output_dir={step_dir(work, name) / 'out'}",
     ]  # fmt: skip
-    return Step(name, cmd, deps=deps, env=run_env(), meta={"kind": "eval", "task": task})
+    meta = {"kind": "eval", "task": task}
+    return Step(name, cmd, deps=deps, env=run_env(), meta=meta, keep=(EVAL_INFO,))
 
 
 def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path) -> list[Step]:
@@ -93,8 +104,12 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
                     "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}", *common, *flags,
                 ]  # fmt: skip
                 meta = {"kind": "finetune", "arm": arm, "task": task, "seed": seed}
-                steps.append(Step(name, cmd, env=run_env(), meta=meta))
                 ckpt = out / "checkpoints" / "last" / "pretrained_model"
+                # its evaluation reads the checkpoint, which the ledger does not keep: a fine-tune finished
+                # only in the ledger runs again when its evaluation has still to run
+                steps.append(
+                    Step(name, cmd, env=run_env(), meta=meta, keep=(METRICS,), provides=(CHECKPOINT,))
+                )
                 steps.append(eval_step(f"eval_{name}", ckpt, task, args, (name,), work))
     return steps
 
@@ -102,7 +117,7 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
 def eval_metrics(work: Path, eval_name: str, task: str) -> dict | None:
     """lerobot-eval's metrics of `task`: its group (our multi-task envs group by task), or the only group (a
     LeRobot env, such as pusht, groups by env type). None until the step has finished."""
-    info = step_dir(work, eval_name) / "out" / "eval_info.json"
+    info = step_dir(work, eval_name) / EVAL_INFO
     if not (read_done(work, eval_name) and info.exists()):
         return None
     groups = json.loads(info.read_text())["per_group"]
@@ -138,7 +153,7 @@ def collect_results(args, arms: dict[str, list[str]], work: Path) -> dict:
                     continue
                 results["arms"][arm].setdefault(task, []).append(v)
                 results["max_reward"][arm].setdefault(task, []).append(max_reward(work, f"eval_{name}", task))
-                rows = read_metrics(step_dir(work, name) / "out" / "metrics.csv")
+                rows = read_metrics(step_dir(work, name) / METRICS)
                 curve = [
                     (int(r["env_steps"]), 100 * float(r["eval_success_rate"]))
                     for r in rows
@@ -276,6 +291,7 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, dict[str, list[str]
     ap.add_argument("--curve_every", type=int, default=4, help="in-training evaluation every N iterations")
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--report_only", action="store_true")
+    ap.add_argument("--commit", action="store_true", help="git-commit each finished step's ledger entry")
     args = ap.parse_args(argv)
     return args, dict(parse_arm(a) for a in args.arm), common
 
@@ -285,8 +301,12 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = args.results_dir
     work = out_dir / "work"
     start = time.time()
-    if not args.report_only:
-        status = run_steps(build_steps(args, arms, common, work), work, args.parallel, cwd=Path.cwd())
+    ledger = Ledger(out_dir / "steps", commit=args.commit)
+    steps = build_steps(args, arms, common, work)
+    if args.report_only:
+        sync_finished(steps, work, ledger)
+    else:
+        status = run_steps(steps, work, args.parallel, cwd=Path.cwd(), ledger=ledger)
         bad = sorted(n for n, s in status.items() if s in ("failed", "skipped"))
         if bad:
             print(f"{len(bad)} step(s) did not finish: {', '.join(bad)}")

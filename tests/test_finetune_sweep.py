@@ -5,12 +5,15 @@ report with PushT's coverage measure, and a learning-rate-0 control that leaves 
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 
 import pytest
 from safetensors.torch import load_file
 from test_finetune_pusht import save_tiny_pusht_checkpoint
 
 from eval import finetune_sweep
+from eval.finetune_sweep import CHECKPOINT
 from eval.reproduce_lib.steps import step_dir
 
 TASK = "PushT-v0"
@@ -38,14 +41,23 @@ def test_env_and_env_flags_reach_every_finetune_and_evaluation(tmp_path):
         assert not any(flag.startswith("--env.render") for flag in cmd)
 
 
+def git(repo, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True, text=True).stdout
+
+
 def test_a_pusht_sweep_reports_success_coverage_and_a_learning_rate_0_control(tmp_path):
     ckpt = save_tiny_pusht_checkpoint(tmp_path / "pretrained")
-    out = tmp_path / "sweep"
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git(repo, "init", "-q", "-b", "main")
+    git(repo, "config", "user.email", "ci@example.com")
+    git(repo, "config", "user.name", "ci")
+    out = repo / "sweep"
     argv = [
         f"--policy_path={ckpt}", "--env=pusht", "--env_flags=--env.episode_length=16", f"--tasks={TASK}",
         "--seeds=0", "--arm", "ppo=--finetune.lr=1e-2", "--arm", "lr0=--finetune.lr=0",
-        f"--results_dir={out}", "--total_env_steps=128", "--eval_episodes=4", "--curve_episodes=4",
-        "--curve_every=1", "--parallel=2",
+        f"--results_dir={out}", "--commit", "--total_env_steps=128", "--eval_episodes=4",
+        "--curve_episodes=4", "--curve_every=1", "--parallel=2",
         "--", "--finetune.n_envs=4", "--finetune.async_envs=false", "--finetune.n_init_episodes=4",
         "--finetune.minibatch_size=16", "--finetune.update_epochs=1", "--finetune.critic_warmup_iterations=0",
         "--finetune.final_eval_episodes=4", "--finetune.target_kl=null", "--finetune.reg=none",
@@ -79,3 +91,30 @@ def test_a_pusht_sweep_reports_success_coverage_and_a_learning_rate_0_control(tm
         return max((after[k] - before[k]).abs().max().item() for k in before)
 
     assert moved("lr0") == 0.0 and moved("ppo") > 0.0
+
+    # every step's compact results are committed; a fresh clone reports them and reruns nothing
+    names = [f"eval_pretrained_{TASK}"] + [
+        f"{k}ft_{a}_{TASK}_seed0" for a in ("ppo", "lr0") for k in ("", "eval_")
+    ]
+    for name in names:
+        assert git(repo, "log", "--format=%s", "--", f"sweep/steps/{name}").strip(), name
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(repo), str(clone)], check=True)
+    fresh = [a.replace(str(out), str(clone / "sweep")) for a in argv]
+    assert (
+        finetune_sweep.main([*fresh[: fresh.index("--")], "--report_only", *fresh[fresh.index("--") :]]) == 0
+    )
+    again = json.loads((clone / "sweep" / "results.json").read_text())
+    for key in ("pretrained", "arms", "max_reward", "curves"):
+        assert again[key] == results[key], key
+    assert finetune_sweep.main(fresh) == 0
+    assert json.loads((clone / "sweep" / "results.json").read_text())["arms"] == results["arms"]
+    for arm in ("ppo", "lr0"):  # no fine-tune ran again: the ledger keeps no checkpoint
+        assert not (step_dir(clone / "sweep" / "work", f"ft_{arm}_{TASK}_seed0") / CHECKPOINT).exists()
+    # an evaluation still to run reruns its fine-tune (finished only in the ledger) for the checkpoint
+    shutil.rmtree(clone / "sweep" / "steps" / f"eval_ft_ppo_{TASK}_seed0")
+    shutil.rmtree(step_dir(clone / "sweep" / "work", f"eval_ft_ppo_{TASK}_seed0"))
+    assert finetune_sweep.main(fresh) == 0
+    assert (step_dir(clone / "sweep" / "work", f"ft_ppo_{TASK}_seed0") / CHECKPOINT).exists()
+    assert not (step_dir(clone / "sweep" / "work", f"ft_lr0_{TASK}_seed0") / CHECKPOINT).exists()
+    assert len(json.loads((clone / "sweep" / "results.json").read_text())["arms"]["ppo"][TASK]) == 1

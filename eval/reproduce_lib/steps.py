@@ -196,6 +196,14 @@ def _sync_ledger(steps, work, ledger, hashes, where, log) -> None:
             log(f"[recorded] {s.name} into {ledger.folder(s.name)} (it had finished in the work folder)")
 
 
+def sync_finished(steps: list[Step], work: Path, ledger: Ledger, log: Callable[[str], None] = print) -> None:
+    """Bring the work folder and the ledger level without running anything: a report of a fresh clone's
+    work folder then sees every step the ledger holds."""
+    hashes = step_hashes(steps, Path(work))
+    where, _ = _plan_state(steps, Path(work), ledger, hashes)
+    _sync_ledger(steps, Path(work), ledger, hashes, where, log)
+
+
 def run_steps(
     steps: list[Step],
     work: Path,
