@@ -4,15 +4,16 @@ collector's default (`--sac.train_freq`).
     python -m eval.sac_learning_check --output_dir=outputs/sac_check --commit   # runs, then the table
     python -m eval.sac_learning_check --report                                  # the table only
 
-Every (setting, task, seed) is one `lerobot-sodp-collect --behavior=sac` run with a deterministic learning
-curve (`--sac.eval_every`), checkpointed and resumed with `--resume=true`, so a killed check reruns with the
-same command and loses at most one checkpoint interval. A finished run's compact results (its curve and run
-record, a few kB) are copied to `--results_dir`, inside the repository, and with `--commit` committed at
-once, so a fresh clone skips every finished run: the buffers and checkpoints stay in `--output_dir`. The
-table reads `--results_dir` and gives each
-setting's success at each curve step, pooled over seeds (episodes = seeds x eval episodes), and its verdict
-against UTD 1 of the same backend: "below" only when it is lower by more than 2 standard errors of the
-difference of the two pooled success rates.
+UTD 1 and the cheapest ratio run first on every task; a ratio between them runs on a task only once the
+cheapest is below UTD 1 there (otherwise the cheapest is the default whatever the others score, and the table
+says "not needed"). Every (setting, task, seed) is one `lerobot-sodp-collect --behavior=sac` run with a
+deterministic learning curve (`--sac.eval_every`), checkpointed and resumed with `--resume=true`, so a killed
+check reruns with the same command and loses at most one checkpoint interval. A finished run's compact results
+(its curve and run record, a few kB) are copied to `--results_dir`, inside the repository, and with `--commit`
+committed at once, so a fresh clone skips every finished run: the buffers and checkpoints stay in
+`--output_dir`. The table reads `--results_dir` and gives each setting's success at each curve step, pooled
+over seeds (episodes = seeds x eval episodes), and its verdict against UTD 1 of the same backend: "below" only
+when it is lower by more than 2 standard errors of the difference of the two pooled success rates.
 """
 
 from __future__ import annotations
@@ -92,6 +93,52 @@ def pooled(rates: list[float], episodes: int) -> tuple[float, float]:
     return p, math.sqrt(max(p * (1 - p), 0.25 / n) / n)  # floor: a 0% or 100% cell still has noise
 
 
+def scores(args, task: str, step: int) -> dict[int, tuple[float, float]]:
+    """train_freq -> pooled (success, standard error) at `step`, for the settings every seed has reached."""
+    out = {}
+    for f in TRAIN_FREQS:
+        rates = [
+            c[step]
+            for s in args.seeds
+            if (c := curve(args.results_dir, args.backend, f, task, s)) and step in c
+        ]
+        if len(rates) == len(args.seeds):
+            out[f] = pooled(rates, args.eval_episodes)
+    return out
+
+
+def is_below(score: tuple[float, float], base: tuple[float, float]) -> bool:
+    return score[0] - base[0] < -2 * math.hypot(score[1], base[1])
+
+
+def settings_to_run(args, task: str) -> tuple[int, ...]:
+    """UTD 1 and the cheapest ratio always; the ones between only once the cheapest is below UTD 1 at some
+    report step, since otherwise the cheapest is the default whatever they score."""
+    ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
+    cells = [scores(args, task, step) for step in args.report_steps]
+    if ends_scored(args, task) and any(is_below(c[ends[1]], c[ends[0]]) for c in cells):
+        return TRAIN_FREQS
+    return ends
+
+
+def ends_scored(args, task: str) -> bool:
+    """Whether UTD 1 and the cheapest ratio have every seed at every report step on `task`."""
+    cells = [scores(args, task, step) for step in args.report_steps]
+    return all(f in c for c in cells for f in (TRAIN_FREQS[0], TRAIN_FREQS[-1]))
+
+
+def next_run(args) -> tuple[int, str, int] | None:
+    """The next (train_freq, task, seed) to run: every task's UTD 1 and cheapest runs first, then the ratios
+    between where the cheapest fell below."""
+    for pick in (lambda task: (TRAIN_FREQS[0], TRAIN_FREQS[-1]), lambda task: settings_to_run(args, task)):
+        for task in TASKS:
+            for seed in args.seeds:
+                for f in pick(task):
+                    if curve(args.results_dir, args.backend, f, task, seed) is None:
+                        return f, task, seed
+    return None
+
+
 def table(args) -> str:
     lines = [
         f"SAC learning check ({args.backend}, {args.eval_episodes} deterministic episodes per point, "
@@ -101,25 +148,19 @@ def table(args) -> str:
         "|---|---:|" + "---:|" * len(TRAIN_FREQS),
     ]
     for task in TASKS:
-        curves = {
-            f: [curve(args.results_dir, args.backend, f, task, s) for s in args.seeds] for f in TRAIN_FREQS
-        }
+        to_run = settings_to_run(args, task)
         for step in args.report_steps:
-            scores = {}
-            for f in TRAIN_FREQS:
-                rates = [c[step] for c in curves[f] if c is not None and step in c]
-                if len(rates) == len(args.seeds):
-                    scores[f] = pooled(rates, args.eval_episodes)
-            base = scores.get(TRAIN_FREQS[0])
+            cell_scores = scores(args, task, step)
+            base = cell_scores.get(TRAIN_FREQS[0])
             cells = []
             for f in TRAIN_FREQS:
-                if f not in scores:
-                    cells.append("pending")
+                if f not in cell_scores:
+                    cells.append("not needed" if f not in to_run and ends_scored(args, task) else "pending")
                 elif f == TRAIN_FREQS[0] or base is None:
-                    cells.append(f"{100 * scores[f][0]:.0f}")
+                    cells.append(f"{100 * cell_scores[f][0]:.0f}")
                 else:
-                    below = scores[f][0] - base[0] < -2 * math.hypot(scores[f][1], base[1])
-                    cells.append(f"{100 * scores[f][0]:.0f} ({'below' if below else 'not below'})")
+                    below = is_below(cell_scores[f], base)
+                    cells.append(f"{100 * cell_scores[f][0]:.0f} ({'below' if below else 'not below'})")
             lines.append(f"| {task} | {step:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -137,15 +178,10 @@ def main() -> None:
     ap.add_argument("--report_steps", type=int, nargs="+", default=[100_000, 200_000])
     ap.add_argument("--report", action="store_true", help="print the table of the finished runs only")
     args = ap.parse_args()
-    if not args.report:
-        for task in TASKS:
-            for seed in args.seeds:
-                for f in TRAIN_FREQS:
-                    if curve(args.results_dir, args.backend, f, task, seed) is not None:
-                        continue
-                    print(" ".join(command(args, f, task, seed)), flush=True)
-                    subprocess.run(command(args, f, task, seed), check=True)
-                    keep(args, f, task, seed)
+    while not args.report and (run := next_run(args)) is not None:
+        print(" ".join(command(args, *run)), flush=True)
+        subprocess.run(command(args, *run), check=True)
+        keep(args, *run)
     print(table(args))
 
 

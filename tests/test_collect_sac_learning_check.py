@@ -8,7 +8,7 @@ import json
 import subprocess
 from pathlib import Path
 
-from eval.sac_learning_check import TASKS, command, curve, keep, run_dir, table
+from eval.sac_learning_check import TASKS, command, curve, keep, next_run, run_dir, table
 
 
 def write_curve(out: Path, train_freq: int, task: str, seed: int, rates: dict[int, float]) -> None:
@@ -42,6 +42,32 @@ def test_table_verdicts_and_pending_cells(tmp_path):
     assert f"| {TASKS[1]} | 100,000 | pending | pending | pending |" in table(args)
     cmd = command(args, 4, task, 1)
     assert "--sac.train_freq=4" in cmd and "--resume=true" in cmd and "--sac.eval_every=25000" in cmd
+
+
+def test_utd_1_and_the_cheapest_ratio_run_first_and_the_ratio_between_only_where_the_cheapest_is_below(
+    tmp_path,
+):
+    args = argparse.Namespace(
+        results_dir=tmp_path, backend="sbx", eval_episodes=20, seeds=[0, 1], report_steps=[100_000, 200_000]
+    )
+    assert next_run(args) == (1, TASKS[0], 0)
+    write_curve(tmp_path, 1, TASKS[0], 0, {100_000: 0.9, 200_000: 0.9})
+    assert next_run(args) == (4, TASKS[0], 0)
+    for task in TASKS:
+        for seed in (0, 1):
+            for f in (1, 4):
+                if curve(tmp_path, "sbx", f, task, seed) is None:
+                    low = task == TASKS[1] and f == 4
+                    write_curve(tmp_path, f, task, seed, {100_000: 0.2 if low else 0.9, 200_000: 0.9})
+    # the cheapest is below UTD 1 on the second task only: train_freq 2 runs there, nowhere else
+    assert next_run(args) == (2, TASKS[1], 0)
+    write_curve(tmp_path, 2, TASKS[1], 0, {100_000: 0.9, 200_000: 0.9})
+    assert next_run(args) == (2, TASKS[1], 1)
+    write_curve(tmp_path, 2, TASKS[1], 1, {100_000: 0.9, 200_000: 0.9})
+    assert next_run(args) is None
+    rows = [line for line in table(args).splitlines() if line.startswith("| ")]
+    assert f"| {TASKS[0]} | 100,000 | 90 | not needed | 90 (not below) |" in rows
+    assert f"| {TASKS[1]} | 100,000 | 90 | 90 (not below) | 20 (below) |" in rows
 
 
 def test_a_finished_run_is_kept_in_the_results_folder_and_committed(tmp_path):
