@@ -116,14 +116,13 @@ def settings_to_run(args, task: str) -> tuple[int, ...]:
     report step, since otherwise the cheapest is the default whatever they score."""
     ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
     cells = [scores(args, task, step) for step in args.report_steps]
-    if ends_scored(args, task) and any(is_below(c[ends[1]], c[ends[0]]) for c in cells):
+    if ends_scored(cells) and any(is_below(c[ends[1]], c[ends[0]]) for c in cells):
         return TRAIN_FREQS
     return ends
 
 
-def ends_scored(args, task: str) -> bool:
-    """Whether UTD 1 and the cheapest ratio have every seed at every report step on `task`."""
-    cells = [scores(args, task, step) for step in args.report_steps]
+def ends_scored(cells: list[dict[int, tuple[float, float]]]) -> bool:
+    """Whether UTD 1 and the cheapest ratio have a score in every report step's `scores`."""
     return all(f in c for c in cells for f in (TRAIN_FREQS[0], TRAIN_FREQS[-1]))
 
 
@@ -149,13 +148,14 @@ def table(args) -> str:
     ]
     for task in TASKS:
         to_run = settings_to_run(args, task)
-        for step in args.report_steps:
-            cell_scores = scores(args, task, step)
+        per_step = {step: scores(args, task, step) for step in args.report_steps}
+        decided = ends_scored(list(per_step.values()))
+        for step, cell_scores in per_step.items():
             base = cell_scores.get(TRAIN_FREQS[0])
             cells = []
             for f in TRAIN_FREQS:
                 if f not in cell_scores:
-                    cells.append("not needed" if f not in to_run and ends_scored(args, task) else "pending")
+                    cells.append("not needed" if f not in to_run and decided else "pending")
                 elif f == TRAIN_FREQS[0] or base is None:
                     cells.append(f"{100 * cell_scores[f][0]:.0f}")
                 else:
