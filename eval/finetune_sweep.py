@@ -13,8 +13,10 @@ LeRobot DiffusionPolicy takes on Meta-World).
 Each arm is a name and the lerobot-sodp-finetune flags that make it (on top of the flags after `--`); every
 (arm, task, seed) is one fine-tune run and one lerobot-eval of its final checkpoint (deterministic DDIM,
 `--eval_episodes` episodes from a fixed seed), and the pre-trained planner is evaluated on each task the same
-way. Runs are cached steps (eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or
-extended sweep continues where it stopped; at most `--parallel` run at once (each fine-tune uses one learner
+way, sampling with the fine-tuned chain's DDIM steps (`--finetune.ddim_steps` after `--`, else the
+fine-tuner's default), as every fine-tuned checkpoint does. Runs are cached steps
+(eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or extended sweep continues where
+it stopped; at most `--parallel` run at once (each fine-tune uses one learner
 thread plus its env workers). Each finished step's compact results (a fine-tune's metrics.csv, an
 evaluation's eval_info.json) are recorded in the ledger `<results_dir>/steps/` (eval/reproduce_lib/ledger.py)
 and, with `--commit`, git-committed at once: a fresh clone of the repository then skips every finished run
@@ -39,6 +41,7 @@ from eval.reproduce_lib.markdown import fmt_cell, md_table, mean_over_tasks
 from eval.reproduce_lib.steps import Step, read_done, run_steps, step_dir, sync_finished
 from eval.reproduce_lib.verdicts import compare
 from eval.runs import BIN, offline_env
+from lerobot_sodp.finetune.config import FinetuneConfig
 from lerobot_sodp.finetune.metrics import read_metrics
 
 
@@ -75,12 +78,27 @@ METRICS = "out/metrics.csv"
 CHECKPOINT = "out/checkpoints/last/pretrained_model/model.safetensors"
 
 
-def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path) -> Step:
+def chain_steps(common: list[str]) -> int | None:
+    """DDIM steps of the fine-tuned chain, which every fine-tuned checkpoint then samples with: the last
+    `--finetune.ddim_steps` of the flags given to every run, else the fine-tuner's default (None: the
+    checkpoint's own)."""
+    given = [f.split("=", 1)[1] for f in common if f.startswith("--finetune.ddim_steps=")]
+    if not given:
+        return FinetuneConfig().ddim_steps
+    return None if given[-1].lower() in ("none", "null") else int(given[-1])
+
+
+def eval_step(
+    name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path, ddim_steps: int | None = None
+) -> Step:
+    """lerobot-eval of `ckpt` on `task`; `ddim_steps` samples with that many DDIM steps instead of the
+    checkpoint's own."""
     cmd = [
         str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(args, task, evaluation=True),
         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_episodes}",
         "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={args.eval_seed}",
         f"--output_dir={step_dir(work, name) / 'out'}",
+        *([f"--policy.num_inference_steps={ddim_steps}"] if ddim_steps else []),
     ]  # fmt: skip
     meta = {"kind": "eval", "task": task}
     return Step(name, cmd, deps=deps, env=run_env(), meta=meta, keep=(EVAL_INFO,))
@@ -88,8 +106,11 @@ def eval_step(name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], wor
 
 def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path) -> list[Step]:
     steps = []
+    # the starting point of every fine-tune samples with the fine-tuned chain's DDIM steps: a checkpoint's own
+    # count may differ, and the pre-trained row would then score another sampler, not the start
     for task in args.tasks:
-        steps.append(eval_step(f"eval_pretrained_{task}", Path(args.policy_path), task, args, (), work))
+        name, ckpt = f"eval_pretrained_{task}", Path(args.policy_path)
+        steps.append(eval_step(name, ckpt, task, args, (), work, ddim_steps=chain_steps(common)))
     for seed in args.seeds:
         for task in args.tasks:
             for arm, flags in arms.items():

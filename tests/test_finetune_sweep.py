@@ -41,6 +41,21 @@ def test_env_and_env_flags_reach_every_finetune_and_evaluation(tmp_path):
         assert not any(flag.startswith("--env.render") for flag in cmd)
 
 
+def test_the_pretrained_row_samples_with_the_fine_tuned_chains_ddim_steps(tmp_path):
+    """A fine-tuned checkpoint samples with --finetune.ddim_steps, so the starting point is scored with the
+    same count, not the checkpoint's own."""
+    base = ["--policy_path=ckpt", "--tasks=reach-v3", "--arm", "lr0=--finetune.lr=0", "--results_dir=out"]
+    steps_flags = lambda cmd: [f for f in cmd if f.startswith("--policy.num_inference_steps")]  # noqa: E731
+    default = commands(base, tmp_path)
+    assert steps_flags(default["eval_pretrained_reach-v3"]) == ["--policy.num_inference_steps=5"]
+    assert steps_flags(default["eval_ft_lr0_reach-v3_seed0"]) == []
+    given = commands([*base, "--", "--finetune.ddim_steps=8"], tmp_path)
+    assert steps_flags(given["eval_pretrained_reach-v3"]) == ["--policy.num_inference_steps=8"]
+    assert "--finetune.ddim_steps=8" in given["ft_lr0_reach-v3_seed0"]
+    own = commands([*base, "--", "--finetune.ddim_steps=null"], tmp_path)
+    assert steps_flags(own["eval_pretrained_reach-v3"]) == []
+
+
 def git(repo, *args: str) -> str:
     return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True, text=True).stdout
 
