@@ -14,10 +14,10 @@ Each arm is a name and the lerobot-sodp-finetune flags that make it (on top of t
 (arm, task, seed) is one fine-tune run and one lerobot-eval of its final checkpoint (deterministic DDIM,
 `--eval_episodes` episodes from a fixed seed), and the pre-trained planner is evaluated on each task the same
 way, sampling with the fine-tuned chain's DDIM steps (`--finetune.ddim_steps` after `--`, else the
-fine-tuner's default), as every fine-tuned checkpoint does. Runs are cached steps
-(eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or extended sweep continues where
-it stopped; at most `--parallel` run at once (each fine-tune uses one learner
-thread plus its env workers). Each finished step's compact results (a fine-tune's metrics.csv, an
+fine-tuner's default) and the `--policy.*` flags after `--`, as every fine-tuned checkpoint does. Runs are
+cached steps (eval/reproduce_lib/steps.py) under `<results_dir>/work/`, so an interrupted or extended sweep
+continues where it stopped; at most `--parallel` run at once (each fine-tune uses one learner thread plus its
+env workers). Each finished step's compact results (a fine-tune's metrics.csv, an
 evaluation's eval_info.json) are recorded in the ledger `<results_dir>/steps/` (eval/reproduce_lib/ledger.py)
 and, with `--commit`, git-committed at once: a fresh clone of the repository then skips every finished run
 and reports it, and reruns only what had not finished (the checkpoints stay in the work folder). Writes
@@ -88,17 +88,25 @@ def chain_steps(common: list[str]) -> int | None:
     return None if given[-1].lower() in ("none", "null") else int(given[-1])
 
 
+def policy_overrides(common: list[str]) -> list[str]:
+    """The `--policy.*` settings of the flags given to every run (`--policy.n_action_steps=8`, say): each
+    fine-tuned checkpoint is saved with them, so the pre-trained planner is scored with them too."""
+    own = ("--policy.path=", "--policy.device=", "--policy.num_inference_steps=")
+    return [f for f in common if f.startswith("--policy.") and not f.startswith(own)]
+
+
 def eval_step(
-    name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path, ddim_steps: int | None = None
-) -> Step:
+    name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path, ddim_steps: int | None = None,
+    overrides: tuple[str, ...] = (),
+) -> Step:  # fmt: skip
     """lerobot-eval of `ckpt` on `task`; `ddim_steps` samples with that many DDIM steps instead of the
-    checkpoint's own."""
+    checkpoint's own, `overrides` are further `--policy.*` flags."""
     cmd = [
         str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(args, task, evaluation=True),
         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_episodes}",
         "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={args.eval_seed}",
         f"--output_dir={step_dir(work, name) / 'out'}",
-        *([f"--policy.num_inference_steps={ddim_steps}"] if ddim_steps else []),
+        *([f"--policy.num_inference_steps={ddim_steps}"] if ddim_steps else []), *overrides,
     ]  # fmt: skip
     meta = {"kind": "eval", "task": task}
     return Step(name, cmd, deps=deps, env=run_env(), meta=meta, keep=(EVAL_INFO,))
@@ -110,7 +118,8 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
     # count may differ, and the pre-trained row would then score another sampler, not the start
     for task in args.tasks:
         name, ckpt = f"eval_pretrained_{task}", Path(args.policy_path)
-        steps.append(eval_step(name, ckpt, task, args, (), work, ddim_steps=chain_steps(common)))
+        overrides = tuple(policy_overrides(common))
+        steps.append(eval_step(name, ckpt, task, args, (), work, chain_steps(common), overrides))
     for seed in args.seeds:
         for task in args.tasks:
             for arm, flags in arms.items():

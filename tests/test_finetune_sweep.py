@@ -56,6 +56,15 @@ def test_the_pretrained_row_samples_with_the_fine_tuned_chains_ddim_steps(tmp_pa
     assert steps_flags(own["eval_pretrained_reach-v3"]) == []
 
 
+def test_the_pretrained_row_takes_the_policy_flags_every_fine_tune_is_saved_with(tmp_path):
+    base = ["--policy_path=ckpt", "--tasks=reach-v3", "--arm", "bc=--finetune.reg=bc", "--results_dir=out"]
+    cmds = commands([*base, "--", "--policy.n_action_steps=8", "--finetune.lr=1e-5"], tmp_path)
+    pre = cmds["eval_pretrained_reach-v3"]
+    assert "--policy.n_action_steps=8" in pre and "--policy.n_action_steps=8" in cmds["ft_bc_reach-v3_seed0"]
+    assert not any(f.startswith("--finetune.") for f in pre)
+    assert [f for f in pre if f.startswith("--policy.path")] == ["--policy.path=ckpt"]
+
+
 def git(repo, *args: str) -> str:
     return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True, text=True).stdout
 
