@@ -32,6 +32,7 @@ from lerobot_sodp.finetune.checkpoint import check_start
 from lerobot_sodp.finetune.evaluation import eval_seed
 from lerobot_sodp.finetune.lerobot_diffusion import DiffusionDenoiser
 from lerobot_sodp.finetune.metrics import read_metrics
+from lerobot_sodp.finetune.objectives import ppo_loss
 
 STATE_DIM, ENV_DIM, ACTION_DIM = 3, 2, 2
 N_OBS, HORIZON, N_ACTION, STEPS = 2, 8, 4, 5
@@ -126,6 +127,48 @@ def test_recomputed_log_probs_are_the_sampling_log_probs(scheduler, prediction, 
         pairs = chain.pair_log_probs(pair_obs, chains[b, steps], chains[b, steps + 1], k)
     torch.testing.assert_close(pairs.view(4, n_ft), old, atol=1e-5, rtol=0)
     assert chain.log_prob_dims == N_ACTION * ACTION_DIM
+
+
+def test_ppo_through_the_adapters_chain_raises_a_reward_on_the_executed_actions():
+    """The PPO gradient points the right way through the policy's own UNet: with the reward the mean of the
+    executed actions' first dimension, a few PPO iterations raise it in the stochastic chain and in
+    LeRobot's deterministic predict_action_chunk alike (a flipped advantage lowers both)."""
+    policy = tiny_policy()
+    executed = slice(N_OBS - 1, N_OBS - 1 + N_ACTION)
+    mask = torch.zeros(HORIZON, 1)
+    mask[executed] = 1.0
+    denoiser = DiffusionDenoiser(policy.diffusion, STEPS)
+    chain = FineTunedChain(
+        denoiser, None, log_prob_mask=mask, noise_clip=3.0, log_prob_clamp=(-5.0, None),
+        sampler=ChainSampler(STEPS, 1.0, 0.1, executed),
+    )  # fmt: skip
+    obs = {k: v.repeat(16, 1, 1) for k, v in observations(batch=4).items()}
+    noise = torch.randn(64, HORIZON, ACTION_DIM, generator=torch.Generator().manual_seed(6))
+    optimizer = torch.optim.Adam(denoiser.parameters(), lr=1e-3, eps=1e-5)
+    torch.manual_seed(7)
+
+    def deterministic() -> float:
+        with torch.no_grad():
+            return policy.predict_action_chunk(obs, noise=noise)[..., 0].mean().item()
+
+    start, stochastic = deterministic(), []
+    for _ in range(4):
+        chains, old = chain.sample(obs)
+        reward = chains[:, -1, executed, 0].mean(dim=1)
+        stochastic.append(reward.mean().item())
+        advantages = (reward - reward.mean()) / (reward.std() + 1e-8)
+        b, k = torch.meshgrid(torch.arange(64), torch.arange(STEPS), indexing="ij")
+        b, k = b.flatten(), k.flatten()
+        for _epoch in range(3):
+            new = chain.pair_log_probs(
+                {key: v[b] for key, v in obs.items()}, chains[b, k], chains[b, k + 1], k
+            )
+            loss, _ = ppo_loss(new, old[b, k], advantages[b], 0.2, log_prob_scale=1.0 / chain.log_prob_dims)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    assert deterministic() > start + 0.1
+    assert stochastic[-1] > stochastic[0] + 0.1
 
 
 def test_the_adapter_trains_the_policys_own_weights_with_its_own_loss():
