@@ -129,10 +129,11 @@ def test_recomputed_log_probs_are_the_sampling_log_probs(scheduler, prediction, 
     assert chain.log_prob_dims == N_ACTION * ACTION_DIM
 
 
-def test_ppo_through_the_adapters_chain_raises_a_reward_on_the_executed_actions():
-    """The PPO gradient points the right way through the policy's own UNet: with the reward the mean of the
-    executed actions' first dimension, a few PPO iterations raise it in the stochastic chain and in
-    LeRobot's deterministic predict_action_chunk alike (a flipped advantage lowers both)."""
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_ppo_through_the_adapters_chain_moves_the_executed_actions_the_rewards_way(sign):
+    """The PPO gradient points the right way through the policy's own UNet: with the reward `sign` times the
+    mean of the executed actions' first dimension, a few PPO iterations move that mean the reward's way in
+    the stochastic chain and in LeRobot's deterministic predict_action_chunk alike."""
     policy = tiny_policy()
     executed = slice(N_OBS - 1, N_OBS - 1 + N_ACTION)
     mask = torch.zeros(HORIZON, 1)
@@ -154,7 +155,7 @@ def test_ppo_through_the_adapters_chain_raises_a_reward_on_the_executed_actions(
     start, stochastic = deterministic(), []
     for _ in range(4):
         chains, old = chain.sample(obs)
-        reward = chains[:, -1, executed, 0].mean(dim=1)
+        reward = sign * chains[:, -1, executed, 0].mean(dim=1)
         stochastic.append(reward.mean().item())
         advantages = (reward - reward.mean()) / (reward.std() + 1e-8)
         b, k = torch.meshgrid(torch.arange(64), torch.arange(STEPS), indexing="ij")
@@ -167,7 +168,7 @@ def test_ppo_through_the_adapters_chain_raises_a_reward_on_the_executed_actions(
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-    assert deterministic() > start + 0.1
+    assert sign * (deterministic() - start) > 0.1
     assert stochastic[-1] > stochastic[0] + 0.1
 
 
