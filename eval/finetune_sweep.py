@@ -88,25 +88,30 @@ def chain_steps(common: list[str]) -> int | None:
     return None if given[-1].lower() in ("none", "null") else int(given[-1])
 
 
-def policy_overrides(common: list[str]) -> list[str]:
-    """The `--policy.*` settings of the flags given to every run (`--policy.n_action_steps=8`, say): each
-    fine-tuned checkpoint is saved with them, so the pre-trained planner is scored with them too."""
-    own = ("--policy.path=", "--policy.device=", "--policy.num_inference_steps=")
-    return [f for f in common if f.startswith("--policy.") and not f.startswith(own)]
+def pretrained_policy_flags(common: list[str]) -> list[str]:
+    """The `--policy.*` flags the pre-trained planner is scored with: those given to every run
+    (`--policy.n_action_steps=8`, say), which each fine-tuned checkpoint is saved with, and the fine-tuned
+    chain's DDIM steps in place of the checkpoint's own (`chain_steps`; None keeps the flags' own)."""
+    own = ("--policy.path=", "--policy.device=")
+    flags = [f for f in common if f.startswith("--policy.") and not f.startswith(own)]
+    steps = chain_steps(common)
+    if steps is None:
+        return flags
+    steps_flag = "--policy.num_inference_steps="
+    return [*(f for f in flags if not f.startswith(steps_flag)), f"{steps_flag}{steps}"]
 
 
 def eval_step(
-    name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path, ddim_steps: int | None = None,
-    overrides: tuple[str, ...] = (),
+    name: str, ckpt: Path, task: str, args, deps: tuple[str, ...], work: Path,
+    policy_flags: tuple[str, ...] = (),
 ) -> Step:  # fmt: skip
-    """lerobot-eval of `ckpt` on `task`; `ddim_steps` samples with that many DDIM steps instead of the
-    checkpoint's own, `overrides` are further `--policy.*` flags."""
+    """lerobot-eval of `ckpt` on `task`, with further `--policy.*` flags `policy_flags`."""
     cmd = [
         str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(args, task, evaluation=True),
         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_episodes}",
         "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={args.eval_seed}",
         f"--output_dir={step_dir(work, name) / 'out'}",
-        *([f"--policy.num_inference_steps={ddim_steps}"] if ddim_steps else []), *overrides,
+        *policy_flags,
     ]  # fmt: skip
     meta = {"kind": "eval", "task": task}
     return Step(name, cmd, deps=deps, env=run_env(), meta=meta, keep=(EVAL_INFO,))
@@ -118,8 +123,7 @@ def build_steps(args, arms: dict[str, list[str]], common: list[str], work: Path)
     # count may differ, and the pre-trained row would then score another sampler, not the start
     for task in args.tasks:
         name, ckpt = f"eval_pretrained_{task}", Path(args.policy_path)
-        overrides = tuple(policy_overrides(common))
-        steps.append(eval_step(name, ckpt, task, args, (), work, chain_steps(common), overrides))
+        steps.append(eval_step(name, ckpt, task, args, (), work, tuple(pretrained_policy_flags(common))))
     for seed in args.seeds:
         for task in args.tasks:
             for arm, flags in arms.items():

@@ -54,6 +54,11 @@ def test_the_pretrained_row_samples_with_the_fine_tuned_chains_ddim_steps(tmp_pa
     assert "--finetune.ddim_steps=8" in given["ft_lr0_reach-v3_seed0"]
     own = commands([*base, "--", "--finetune.ddim_steps=null"], tmp_path)
     assert steps_flags(own["eval_pretrained_reach-v3"]) == []
+    # with no --finetune.ddim_steps the chain takes the planner's steps, as overridden for every run
+    own = commands([*base, "--", "--finetune.ddim_steps=null", "--policy.num_inference_steps=7"], tmp_path)
+    assert steps_flags(own["eval_pretrained_reach-v3"]) == ["--policy.num_inference_steps=7"]
+    given = commands([*base, "--", "--policy.num_inference_steps=7"], tmp_path)
+    assert steps_flags(given["eval_pretrained_reach-v3"]) == ["--policy.num_inference_steps=5"]
 
 
 def test_the_pretrained_row_takes_the_policy_flags_every_fine_tune_is_saved_with(tmp_path):
