@@ -111,11 +111,16 @@ def is_below(score: tuple[float, float], base: tuple[float, float]) -> bool:
     return score[0] - base[0] < -2 * math.hypot(score[1], base[1])
 
 
-def settings_to_run(args, task: str) -> tuple[int, ...]:
+def task_scores(args, task: str) -> dict[int, dict[int, tuple[float, float]]]:
+    """report step -> `scores` on `task`, every curve read once."""
+    return {step: scores(args, task, step) for step in args.report_steps}
+
+
+def settings_to_run(cells: list[dict[int, tuple[float, float]]]) -> tuple[int, ...]:
     """UTD 1 and the cheapest ratio always; the ones between only once the cheapest is below UTD 1 at some
-    report step, since otherwise the cheapest is the default whatever they score."""
+    report step (`cells`: each report step's `scores`), since otherwise the cheapest is the default whatever
+    they score."""
     ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
-    cells = [scores(args, task, step) for step in args.report_steps]
     if ends_scored(cells) and any(is_below(c[ends[1]], c[ends[0]]) for c in cells):
         return TRAIN_FREQS
     return ends
@@ -129,7 +134,8 @@ def ends_scored(cells: list[dict[int, tuple[float, float]]]) -> bool:
 def next_run(args) -> tuple[int, str, int] | None:
     """The next (train_freq, task, seed) to run: every task's UTD 1 and cheapest runs first, then the ratios
     between where the cheapest fell below."""
-    for pick in (lambda task: (TRAIN_FREQS[0], TRAIN_FREQS[-1]), lambda task: settings_to_run(args, task)):
+    ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
+    for pick in (lambda task: ends, lambda task: settings_to_run(list(task_scores(args, task).values()))):
         for task in TASKS:
             for seed in args.seeds:
                 for f in pick(task):
@@ -147,8 +153,8 @@ def table(args) -> str:
         "|---|---:|" + "---:|" * len(TRAIN_FREQS),
     ]
     for task in TASKS:
-        to_run = settings_to_run(args, task)
-        per_step = {step: scores(args, task, step) for step in args.report_steps}
+        per_step = task_scores(args, task)
+        to_run = settings_to_run(list(per_step.values()))
         decided = ends_scored(list(per_step.values()))
         for step, cell_scores in per_step.items():
             base = cell_scores.get(TRAIN_FREQS[0])
