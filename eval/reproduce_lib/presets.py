@@ -305,13 +305,13 @@ class CpuMt10(Preset):
     transfer_tasks: tuple[str, ...] = ()
 
 
-# SAC at paper-like scale on a CPU: sbx at one update per 4 env steps
-# (docs/decisions/0011-sac-implementation.md; its learning check decides it finally), checkpointed and
+# SAC at paper-like scale on a CPU: sbx at one update per 2 env steps, the cheapest ratio its learning
+# check finds not below one per env step (docs/decisions/0011-sac-implementation.md), checkpointed and
 # resumed so that a killed run loses at most one interval, with a deterministic learning curve every 25k
 # env steps.
 PAPER_SCALE_SAC_ARGS = (
     "--sac.backend=sbx",
-    "--sac.train_freq=4",
+    "--sac.train_freq=2",
     "--sac.gradient_steps=1",
     "--sac.checkpoint_every=25000",
     "--resume=true",

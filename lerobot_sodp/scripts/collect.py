@@ -48,7 +48,7 @@ class SACConfig:
     backend: str = "sbx"
     # Env steps between gradient phases, and gradient steps per phase (updates per env step =
     # gradient_steps / train_freq); docs/decisions/0011-sac-implementation.md gives the default's reasons.
-    train_freq: int = 4
+    train_freq: int = 2
     gradient_steps: int = 1
     # Meta-World's protocol for the data learner: False = episodes end only at the time limit (a truncation,
     # bootstrapped), as Meta-World's SAC baselines and the MTDiff data do; True = also at the first success.

@@ -104,7 +104,7 @@ class SACSettings:
     """What a SAC run learns with; a resumed run must use the same."""
 
     backend: str = "sbx"
-    train_freq: int = 4
+    train_freq: int = 2
     gradient_steps: int = 1
     learning_starts: int = 1000
     batch_size: int = 256
