@@ -33,6 +33,7 @@ BIN = Path(sys.executable).parent
 RESULTS = Path(__file__).resolve().parent / "results" / "sac_learning_check"
 TASKS = ("reach-v3", "drawer-close-v3", "window-open-v3")
 TRAIN_FREQS = (1, 2, 4)  # gradient_steps 1: UTD 1, 1/2, 1/4
+ENDS = (TRAIN_FREQS[0], TRAIN_FREQS[-1])  # UTD 1 and the cheapest ratio: always run
 
 
 def run_dir(out: Path, backend: str, train_freq: int, task: str, seed: int) -> Path:
@@ -112,7 +113,7 @@ def is_below(score: tuple[float, float], base: tuple[float, float]) -> bool:
 
 
 def task_scores(args, task: str) -> dict[int, dict[int, tuple[float, float]]]:
-    """report step -> `scores` on `task`, every curve read once."""
+    """report step -> `scores` on `task`."""
     return {step: scores(args, task, step) for step in args.report_steps}
 
 
@@ -120,25 +121,24 @@ def settings_to_run(cells: list[dict[int, tuple[float, float]]]) -> tuple[int, .
     """UTD 1 and the cheapest ratio always; the ones between only once the cheapest is below UTD 1 at some
     report step (`cells`: each report step's `scores`), since otherwise the cheapest is the default whatever
     they score."""
-    ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
-    if ends_scored(cells) and any(is_below(c[ends[1]], c[ends[0]]) for c in cells):
+    if ends_scored(cells) and any(is_below(c[ENDS[1]], c[ENDS[0]]) for c in cells):
         return TRAIN_FREQS
-    return ends
+    return ENDS
 
 
 def ends_scored(cells: list[dict[int, tuple[float, float]]]) -> bool:
     """Whether UTD 1 and the cheapest ratio have a score in every report step's `scores`."""
-    return all(f in c for c in cells for f in (TRAIN_FREQS[0], TRAIN_FREQS[-1]))
+    return all(f in c for c in cells for f in ENDS)
 
 
 def next_run(args) -> tuple[int, str, int] | None:
     """The next (train_freq, task, seed) to run: every task's UTD 1 and cheapest runs first, then the ratios
     between where the cheapest fell below."""
-    ends = (TRAIN_FREQS[0], TRAIN_FREQS[-1])
-    for pick in (lambda task: ends, lambda task: settings_to_run(list(task_scores(args, task).values()))):
+    for pick in (lambda task: ENDS, lambda task: settings_to_run(list(task_scores(args, task).values()))):
         for task in TASKS:
+            freqs = pick(task)
             for seed in args.seeds:
-                for f in pick(task):
+                for f in freqs:
                     if curve(args.results_dir, args.backend, f, task, seed) is None:
                         return f, task, seed
     return None
