@@ -111,3 +111,21 @@ def test_paper_preset_report_has_the_curve_row_the_goals_and_the_papers_numbers(
     # the planner's loss curve and whether it flattened: (0.30 + 0.299) / (0.305 + 0.30) - 1 = -1.0%
     assert "Multi-task pre-training loss: 0.500 at 1,000, 0.400 at 2,000," in text
     assert "the fifth before: -1.0%, flattened (flattened: within 3%" in text
+
+
+def test_the_pilot_is_the_paper_preset_on_three_tasks_and_one_seed():
+    """The pilot's SAC commands are the 10-task preset's for its tasks (so its curves are that preset's
+    data runs), its planner pre-trains on those 3 tasks only, and each core arm runs once per task."""
+    pilot = build_plan(PRESETS["cpu-mt10-paper-pilot"], ("main",), Path("/nonexistent/work"))
+    full = build_plan(PRESETS["cpu-mt10-paper"], ("main",), Path("/nonexistent/work"))
+    tasks = ("push-v3", "window-open-v3", "reach-v3")
+    assert [s.meta["task"] for s in pilot.find(kind="sac")] == list(tasks)  # the order they run in
+    for s in pilot.find(kind="sac"):
+        assert s.cmd == full.steps[s.name].cmd and s.meta["steps"] == 500_000
+    assert sorted(pilot.steps[pilot.planners["multi"].data_step].meta["tasks"]) == sorted(tasks)
+    runs = pilot.find(kind="finetune")
+    assert sorted((s.meta["task"], s.meta["variant"]) for s in runs) == sorted(
+        (t, v) for t in tasks for v in ("bc", "none", "bc_only")
+    )
+    assert {s.meta["seed"] for s in runs} == {0}
+    assert "--finetune.total_env_steps=99500" in runs[0].cmd  # 25 iterations of 8 envs x 500: 100k env steps

@@ -348,6 +348,25 @@ class CpuMt10Paper(CpuMt10):
 
 
 @dataclass(frozen=True)
+class CpuMt10PaperPilot(CpuMt10Paper):
+    """cpu-mt10-paper end to end on 3 tasks and one seed, so the 10-task run starts from measured costs and
+    numbers: one task SAC learns late (push), one it learns by 200k env steps (window-open) and an easy one
+    (reach), in the order they run. The same SAC,
+    conversion, pre-training, fine-tune and evaluation settings as cpu-mt10-paper, so its SAC commands (and
+    their learning curves) are the 10-task preset's for these tasks. Cost: SAC about an hour per task on one
+    core (sbx at one update per 2 env steps, plus its 20-episode evaluations), then pre-training and 9
+    fine-tunes with their evaluations."""
+
+    name: str = "cpu-mt10-paper-pilot"
+    pretrain_tasks: tuple[str, ...] = ("push-v3", "window-open-v3", "reach-v3")
+    finetune_tasks: tuple[str, ...] = ("push-v3", "window-open-v3", "reach-v3")
+    seeds: tuple[int, ...] = (0,)
+    forgetting_tasks: tuple[str, ...] | None = ()
+    # The 10-task goals less the data goal, which counts tasks of MT10 (8 of 10).
+    goals: tuple[tuple[str, float], ...] = (("sac_mean", 50.0), ("pretrained_multi_mean", 15.0), ("bc_mean", 50.0))
+
+
+@dataclass(frozen=True)
 class Gpu(Preset):
     """Documented larger preset for one GPU and >= 16 CPU cores (not run on the CPU dev machine).
 
@@ -385,5 +404,6 @@ class Gpu(Preset):
 
 
 PRESETS: dict[str, Preset] = {
-    p.name: p for p in (Smoke(), CpuSmall(), CpuMultitask(), CpuMt10(), CpuMt10Paper(), Gpu())
+    p.name: p
+    for p in (Smoke(), CpuSmall(), CpuMultitask(), CpuMt10(), CpuMt10Paper(), CpuMt10PaperPilot(), Gpu())
 }
