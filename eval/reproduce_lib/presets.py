@@ -363,7 +363,11 @@ class CpuMt10PaperPilot(CpuMt10Paper):
     seeds: tuple[int, ...] = (0,)
     forgetting_tasks: tuple[str, ...] | None = ()
     # The 10-task goals less the data goal, which counts tasks of MT10 (8 of 10).
-    goals: tuple[tuple[str, float], ...] = (("sac_mean", 50.0), ("pretrained_multi_mean", 15.0), ("bc_mean", 50.0))
+    goals: tuple[tuple[str, float], ...] = (
+        ("sac_mean", 50.0),
+        ("pretrained_multi_mean", 15.0),
+        ("bc_mean", 50.0),
+    )
 
 
 @dataclass(frozen=True)
