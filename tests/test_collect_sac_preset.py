@@ -31,8 +31,12 @@ def test_cpu_mt10_paper_plan():
     assert scored == {s.name for s in data_runs}
     runs = plan.find(kind="finetune")
     assert len(runs) == 3 * 10 * 3 and {s.meta["seed"] for s in runs} == {0, 1, 2}
-    pretrain_data = plan.steps[plan.planners["multi"].data_step].meta
-    assert pretrain_data["select"] == "first:0.5" and sorted(pretrain_data["tasks"]) == sorted(MT10)
+    pretrain_data = plan.steps[plan.planners["multi"].data_step]
+    assert pretrain_data.meta["select"] == "first:0.5" and sorted(pretrain_data.meta["tasks"]) == sorted(MT10)
+    # its 10 x 250k frames stay out of the ledger (and the repository); the planner does not
+    assert pretrain_data.keep == () and plan.steps[plan.planners["multi"].step].keep
+    small = build_plan(PRESETS["cpu-mt10"], ("main",), Path("/nonexistent/work"))
+    assert small.steps[small.planners["multi"].data_step].keep == ("out",)
     # the presets that predate the flags keep their SAC commands (so their cached steps stay valid)
     old = build_plan(PRESETS["cpu-mt10"], ("main",), Path("/nonexistent/work")).find(kind="sac")[0]
     assert old.cmd[-1] == "--progress=false" and not old.resumable

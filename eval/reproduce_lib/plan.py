@@ -142,8 +142,10 @@ class Plan:
             "--progress=false",
         ]
         meta = {"kind": "data", "tasks": tasks, "select": select}
-        # the multi-task pre-training set is small enough to commit; the others are rebuilt when needed
-        keep = ("out",) if len(tasks) > 1 and select == MAIN_SELECT else ()
+        # the multi-task pre-training set is committed where the preset says it is small enough; the others
+        # are rebuilt from the SAC buffers when a step needs them
+        committed = len(tasks) > 1 and select == MAIN_SELECT and self.preset.commit_pretrain_data
+        keep = ("out",) if committed else ()
         self.add(
             Step(name, cmd, deps=sacs, env=self.env(), prepare=link_inputs, meta=meta, keep=keep,
                  provides=("out/meta/info.json",))

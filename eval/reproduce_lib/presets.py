@@ -123,6 +123,9 @@ class Preset:
     adroit_sac_steps: int = 30_000
     adroit_pretrain_steps: int = 3000
     adroit_ft_env_steps: int = 24_000
+    # Commit the multi-task pre-training dataset to the ledger beside its planner (False where it is too big
+    # for a repository: a fresh machine then rebuilds it from the SAC buffers, if it has them).
+    commit_pretrain_data: bool = True
     # Extra flags passed to every lerobot-sodp-finetune / lerobot-train run.
     extra_finetune_args: tuple[str, ...] = ()
     extra_train_args: tuple[str, ...] = ()
@@ -345,6 +348,9 @@ class CpuMt10Paper(CpuMt10):
     pretrain_steps: int = 100_000
     seeds: tuple[int, ...] = (0, 1, 2)
     multitask_seeds: tuple[int, ...] | None = ()
+    # About 250k frames per task: hundreds of MB, kept in the work folder only (eval/README.md says how to
+    # push it to the Hub).
+    commit_pretrain_data: bool = False
 
 
 @dataclass(frozen=True)
