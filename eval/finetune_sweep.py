@@ -291,7 +291,7 @@ def write_report(args, arms: dict[str, list[str]], common: list[str], results: d
         "",
         *[f"- `{a}`: `{' '.join(f) or '(no extra flags)'}`" for a, f in arms.items()],
         "",
-        "Wall minutes per fine-tune run (two side by side on the 2 cores): "
+        f"Wall minutes per fine-tune run (at most {args.parallel} at once in the last invocation): "
         + "; ".join(f"{a} {min(w)}-{max(w)}" for a, w in walls.items()),
         "",
         *[f"![{t}](curve_{t}.png)" for t in tasks],

@@ -105,6 +105,7 @@ def test_a_pusht_sweep_reports_success_coverage_and_a_learning_rate_0_control(tm
     assert results["max_reward"]["pretrained"][TASK][0] >= 0.0
     report = (out / "report.md").read_text()
     assert "## Average max reward (%)" in report and "**lr0 > pre-trained:" in report
+    assert "Wall minutes per fine-tune run (at most 2 at once in the last invocation): ppo " in report
     # the control's weights are the pre-trained ones; PPO's moved
     before = load_file(ckpt / "model.safetensors")
 
