@@ -357,11 +357,10 @@ class CpuMt10Paper(CpuMt10):
 class CpuMt10PaperPilot(CpuMt10Paper):
     """cpu-mt10-paper end to end on 3 tasks and one seed, so the 10-task run starts from measured costs and
     numbers: one task SAC learns late (push), one it learns by 200k env steps (window-open) and an easy one
-    (reach), in the order they run. The same SAC,
-    conversion, pre-training, fine-tune and evaluation settings as cpu-mt10-paper, so its SAC commands (and
-    their learning curves) are the 10-task preset's for these tasks. Cost: SAC about an hour per task on one
-    core (sbx at one update per 2 env steps, plus its 20-episode evaluations), then pre-training and 9
-    fine-tunes with their evaluations."""
+    (reach), in the order they run. The same SAC, conversion, pre-training, fine-tune and evaluation
+    settings as cpu-mt10-paper, so its SAC commands (and their learning curves) are the 10-task preset's
+    for these tasks. Cost: SAC about an hour per task on one core (sbx at one update per 2 env steps, plus
+    its 20-episode evaluations), then pre-training and 9 fine-tunes with their evaluations."""
 
     name: str = "cpu-mt10-paper-pilot"
     pretrain_tasks: tuple[str, ...] = ("push-v3", "window-open-v3", "reach-v3")
