@@ -102,7 +102,10 @@ def test_the_adapters_chain_is_predict_action_chunks(scheduler, prediction):
 def test_recomputed_log_probs_are_the_sampling_log_probs(scheduler, prediction, ft_denoising_steps):
     """PPO's ratio is 1 before the first update: `log_probs` and `pair_log_probs` of the sampled chains give
     the log-probs the sampler recorded, through the whole chain or its last K' steps (the frozen copy runs
-    the others), with DPPO's guards on."""
+    the others), with DPPO's guards on. The log-probs are float32 sums over the chunk's executed dims: the
+    recomputation, in batches of other shapes, differs from the sampler's by round-off that depends on the
+    CPU's kernels (relative ~2e-6 on an AVX-512 EPYC), so they are compared to float32 precision, and the
+    ratio PPO forms from them (the per-dim mean, its default) to 1e-5."""
     policy = tiny_policy(scheduler, prediction)
     executed = slice(N_OBS - 1, N_OBS - 1 + N_ACTION)
     mask = torch.zeros(HORIZON, 1)
@@ -117,16 +120,19 @@ def test_recomputed_log_probs_are_the_sampling_log_probs(scheduler, prediction, 
     n_ft = STEPS if ft_denoising_steps is None else ft_denoising_steps
     assert chains.shape == (4, STEPS + 1, HORIZON, ACTION_DIM) and old.shape == (4, n_ft)
     assert torch.isfinite(old).all()
+    assert chain.log_prob_dims == N_ACTION * ACTION_DIM
     with torch.no_grad():
-        torch.testing.assert_close(chain.log_probs(obs, chains), old, atol=1e-5, rtol=0)
+        whole = chain.log_probs(obs, chains)
         # every (chunk, step) pair in one call
         b, k = torch.meshgrid(torch.arange(4), torch.arange(n_ft), indexing="ij")
         b, k = b.flatten(), k.flatten()
         steps = torch.tensor(chain.ft_indices)[k]
         pair_obs = {key: v[b] for key, v in obs.items()}
-        pairs = chain.pair_log_probs(pair_obs, chains[b, steps], chains[b, steps + 1], k)
-    torch.testing.assert_close(pairs.view(4, n_ft), old, atol=1e-5, rtol=0)
-    assert chain.log_prob_dims == N_ACTION * ACTION_DIM
+        pairs = chain.pair_log_probs(pair_obs, chains[b, steps], chains[b, steps + 1], k).view(4, n_ft)
+    for recomputed in (whole, pairs):
+        torch.testing.assert_close(recomputed, old, atol=1e-5, rtol=1e-5)
+        ratio = torch.exp((recomputed - old) / chain.log_prob_dims)
+        assert (ratio - 1.0).abs().max() < 1e-5
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
