@@ -12,6 +12,7 @@ import numpy as np
 from helpers import fabricate_step_outputs
 
 from eval.reproduce_lib.presets import MT10, PAPER_SCALE_SAC_ARGS, PRESETS
+from eval.reproduce_lib.render import sac_label
 from eval.reproduce_lib.report import write_report
 from eval.reproduce_lib.steps import Step, run_steps, step_dir
 from eval.reproduce_lib.tables import build_plan
@@ -112,6 +113,9 @@ def test_paper_preset_report_has_the_curve_row_the_goals_and_the_papers_numbers(
     paper_row = "| the paper: SODP, sub-optimal pre-training | 68.7 | 33.3 | 100.0 | 65.27 (its 10 tasks) |"
     assert paper_row in text
     assert "(the paper: 65.27 vs single-task SAC 60.01 on its MT10 set.)" in text
+    # the data line names the SAC the preset's flags run; presets without them ran the earlier collector's
+    assert "- Data: SAC (sbx, 1 update(s) per 2 env steps) for 4,000 env steps per task" in text
+    assert sac_label(()) == "stable-baselines3"
     # the planner's loss curve and whether it flattened: (0.30 + 0.299) / (0.305 + 0.30) - 1 = -1.0%
     assert "Multi-task pre-training loss: 0.500 at 1,000, 0.400 at 2,000," in text
     assert "the fifth before: -1.0%, flattened (flattened: within 3%" in text

@@ -15,6 +15,17 @@ from eval.reproduce_lib.tables import EXTRA_TABLES, MAIN
 from eval.reproduce_lib.tables.main import figure_tasks, sac_budget
 
 
+def sac_label(sac_args) -> str:
+    """The SAC implementation and update ratio a preset's data runs use: its `--sac.*` flags, or the
+    collector's earlier one where a preset predates them (docs/decisions/0011-sac-implementation.md)."""
+    flags = dict(a.removeprefix("--sac.").split("=", 1) for a in sac_args if a.startswith("--sac."))
+    if "backend" not in flags:
+        return "stable-baselines3"
+    name = {"sb3": "stable-baselines3"}.get(flags["backend"], flags["backend"])
+    updates = flags.get("gradient_steps", "1")
+    return f"{name}, {updates} update(s) per {flags.get('train_freq', '1')} env steps"
+
+
 def render_report(results: dict) -> str:
     """report.md's text from a results.json dict (`results.collect_results`)."""
     p = SimpleNamespace(**results["settings"])
@@ -43,7 +54,7 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         )
         + f"; sum of all step wall times (cached steps included): "
         f"{sum(w or 0 for w in r['wall_s'].values()) / 60:.1f} min",
-        f"- Data: SAC (stable-baselines3) for {p.sac_steps:,} env steps per task on "
+        f"- Data: SAC ({sac_label(getattr(p, 'sac_args', ()))}) for {p.sac_steps:,} env steps per task on "
         f"{', '.join(p.pretrain_tasks)}; pre-training on the first 50% of each buffer (sub-optimal, "
         "no reward, no task id).",
         f"- Pre-training: `{p.train_command} --config_path={p.config_path}`, {p.pretrain_steps:,} steps "
