@@ -102,8 +102,13 @@ def _header(r: dict, p: SimpleNamespace) -> list[str]:
         *(
             [
                 f"- Ledger: `{r['ledger']['path']}`, {r['ledger']['entries']} finished steps, "
-                f"{r['ledger']['mb']:.1f} MB committed (the multi-task planner and its pre-training data "
-                "included): a fresh clone continues this run from it."
+                f"{r['ledger']['mb']:.1f} MB committed (the multi-task planner"
+                + (
+                    " and its pre-training data included"
+                    if getattr(p, "commit_pretrain_data", True)
+                    else ' included; its pre-training data is not: eval/README.md, "Reproduction workflow"'
+                )
+                + "): a fresh clone continues this run from it."
             ]
             if r.get("ledger")
             else []
