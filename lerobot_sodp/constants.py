@@ -11,12 +11,16 @@ NEXT_DONE = "next.done"
 NEXT_SUCCESS = "next.success"
 
 METAWORLD_OBS_DIM = 39
+# The hand's xyz and the gripper opening lead Meta-World's state; objects, their previous frame and the goal
+# follow.
+METAWORLD_AGENT_DIM = 4
 METAWORLD_ACTION_DIM = 4
 METAWORLD_FPS = 80
 METAWORLD_MAX_EPISODE_STEPS = 500
 
 __all__ = [
     "ACTION",
+    "METAWORLD_AGENT_DIM",
     "METAWORLD_ACTION_DIM",
     "METAWORLD_FPS",
     "METAWORLD_MAX_EPISODE_STEPS",

@@ -106,6 +106,44 @@ def test_flat_buffer_roundtrip_and_select(tmp_path, monkeypatch):
     np.testing.assert_array_equal(ds2[0]["observation.state"].numpy(), arrays["observations"][140])
 
 
+def test_split_state_writes_the_hand_and_the_environment_as_a_diffusion_policy_reads_them(
+    tmp_path, monkeypatch
+):
+    lengths = [30, 20]
+    arrays = write_flat(tmp_path / "reach-v3.npz", lengths)
+    root = tmp_path / "ds"
+    run_main(
+        monkeypatch,
+        "--format=flat",
+        f"--input={tmp_path / 'reach-v3.npz'}",
+        "--split_state=true",
+        "--repo_id=local/split",
+        f"--root={root}",
+    )
+    ds = LeRobotDataset("local/split", root=root)
+    assert ds.meta.features["observation.state"]["shape"] == (4,)
+    assert ds.meta.features["observation.environment_state"]["shape"] == (35,)
+    ends = np.cumsum(lengths)
+    for i, got in enumerate(episodes_of(ds)):
+        obs = arrays["observations"][ends[i] - lengths[i] : ends[i]]
+        np.testing.assert_array_equal(got["observation.state"], obs[:, :4])
+        np.testing.assert_array_equal(got["observation.environment_state"], obs[:, 4:])
+        np.testing.assert_array_equal(got["action"], arrays["actions"][ends[i] - lengths[i] : ends[i]])
+
+    # the widths the split is defined for, or an error naming the input and the shape; nothing written
+    np.savez(tmp_path / "narrow.npz", **{**arrays, "observations": arrays["observations"][:, :10]})
+    with pytest.raises(SystemExit) as exc:
+        run_main(
+            monkeypatch,
+            "--format=flat",
+            f"--input={tmp_path / 'narrow.npz'}",
+            "--split_state=true",
+            f"--root={tmp_path / 'narrow_ds'}",
+        )
+    assert "narrow.npz" in str(exc.value.code) and "(39,)" in str(exc.value.code)
+    assert not (tmp_path / "narrow_ds").exists()
+
+
 def test_flat_trailing_partial_episode_is_kept(tmp_path, monkeypatch):
     arrays = write_flat(tmp_path / "reach-v3.npz", [10, 10, 7])
     arrays["dones"][-1] = 0  # the buffer was saved mid-episode

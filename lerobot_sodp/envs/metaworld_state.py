@@ -18,6 +18,7 @@ from gymnasium import spaces
 
 from lerobot_sodp.constants import (
     METAWORLD_ACTION_DIM,
+    METAWORLD_AGENT_DIM,
     METAWORLD_FPS,
     METAWORLD_MAX_EPISODE_STEPS,
     METAWORLD_OBS_DIM,
@@ -25,10 +26,6 @@ from lerobot_sodp.constants import (
 from lerobot_sodp.envs.sim_task import SimTaskEnv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-# The hand's xyz and the gripper opening lead Meta-World's state; objects, their previous frame and the goal
-# follow.
-METAWORLD_AGENT_DIM = 4
 
 
 def observation_dims(split_state: bool) -> dict[str, int]:

@@ -24,6 +24,7 @@ from lerobot.utils.utils import init_logging
 from lerobot_sodp.cli_errors import one_line_errors, take_debug_flag
 from lerobot_sodp.data.sources.formats import READERS, Source, get_reader
 from lerobot_sodp.data.sources.select import parse_selection, select_episodes
+from lerobot_sodp.data.sources.split_state import split_state
 from lerobot_sodp.data.writing.output import DatasetOutputConfig, dataset_summary
 from lerobot_sodp.data.writing.writer import Episode
 from lerobot_sodp.scripts._help import help_requested, print_help
@@ -61,6 +62,10 @@ class ConvertConfig(DatasetOutputConfig):
     trust_pickle: bool = False
     # Frames per second written to the dataset; unset = the format's own rate (Meta-World 80, Adroit 100).
     fps: int | None = None
+    # Write a Meta-World state (39) as the hand (observation.state, 4) and the objects and goal
+    # (observation.environment_state, 35): what a LeRobot DiffusionPolicy needs, and what
+    # --env.split_state=true gives it at run time.
+    split_state: bool = False
 
     def __post_init__(self) -> None:
         if self.format not in READERS:
@@ -102,6 +107,8 @@ def convert(cfg: ConvertConfig) -> Path:
     """Run one conversion; return the dataset root."""
     root = cfg.refuse_existing_root()
     source = get_reader(cfg.format)(cfg)
+    if cfg.split_state:
+        source = split_state(source, origin=cfg.input)
     picks, counts = selected_episodes(source, cfg.select)
     provenance = {
         "tool": "lerobot-sodp-convert",
@@ -139,6 +146,8 @@ The flags a conversion needs:
   --select=first_episodes:N        the first N episodes of each task (MTDiff's sub-optimal split: 1000)
   --repo_id=local/NAME             the dataset id (--dataset.repo_id of the training run)
   --root=DIR                       the dataset folder (--dataset.root of the training run)
+  --split_state=true               Meta-World state as observation.state (hand, 4) and
+                                   observation.environment_state (35), as a LeRobot DiffusionPolicy needs
   --overwrite=true                 replace an existing --root
   --debug                          keep the traceback of a usage error
 """
