@@ -186,7 +186,7 @@ class Plan:
             f"--steps={steps}",
             f"--batch_size={p.batch_size}",
             f"--num_workers={p.num_workers}",
-            f"--save_freq={steps}",
+            f"--save_freq={min(p.pretrain_save_every or steps, steps)}",
             f"--log_freq={max(steps // 10, 1)}",
             f"--output_dir={self.out(name)}",
             *p.extra_train_args,
@@ -194,14 +194,25 @@ class Plan:
         meta = {"kind": "pretrain", "label": label, "steps": steps}
         # the multi-task planner is what every main-table step starts from: committed with the ledger
         keep = (CKPT,) if label == "multi" else (f"{CKPT}/config.json",)
+        resumable = p.pretrain_save_every is not None
         self.add(
             Step(name, cmd, deps=(data_step,), slots=p.train_slots, env=self.env(), meta=meta, keep=keep,
-                 provides=(f"{CKPT}/model.safetensors",), gpus=self.gpus(1.0))
+                 provides=(f"{CKPT}/model.safetensors",), gpus=self.gpus(1.0), resumable=resumable,
+                 continue_cmd=self.continue_training if resumable else None)
         )  # fmt: skip
         ckpt = step_dir(self.work, name) / CKPT
         planner = Planner(label, name, ckpt, data_step, root, repo_id, tasks, select, steps, env_type)
         self.planners[label] = planner
         return planner
+
+    def continue_training(self, folder: Path) -> list[str] | None:
+        """lerobot-train's own resume of an interrupted pre-training step from its last checkpoint (the
+        run's saved config holds its data, budget and output folder); None before its first checkpoint."""
+        config = folder / CKPT / "train_config.json"
+        if not config.is_file():
+            return None
+        return [str(BIN / self.preset.train_command), "--resume=true", f"--config_path={config}",
+                f"--output_dir={folder / 'out'}"]  # fmt: skip
 
     # ---- (4) fine-tuning
     def finetune(self, planner: Planner, task: str, variant: str, seed: int) -> str:

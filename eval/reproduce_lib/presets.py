@@ -129,6 +129,10 @@ class Preset:
     # Extra flags passed to every lerobot-sodp-finetune / lerobot-train run.
     extra_finetune_args: tuple[str, ...] = ()
     extra_train_args: tuple[str, ...] = ()
+    # Pre-training checkpoints every this many steps, and an interrupted pre-training step continues from
+    # its last one (lerobot-train --resume=true) when the runner is started again; None = one checkpoint at
+    # the end and a restart from zero (the commands, so the cached steps, of the presets that predate it).
+    pretrain_save_every: int | None = None
 
     def __post_init__(self) -> None:
         missing = [t for t in self.finetune_tasks if t not in self.pretrain_tasks]
@@ -346,6 +350,8 @@ class CpuMt10Paper(CpuMt10):
         ("bc_mean", 50.0),
     )
     pretrain_steps: int = 100_000
+    # Hours of one core: a run that a session's end stops continues from its last 10k steps.
+    pretrain_save_every: int | None = 10_000
     seeds: tuple[int, ...] = (0, 1, 2)
     multitask_seeds: tuple[int, ...] | None = ()
     # About 250k frames per task: hundreds of MB, kept in the work folder only (eval/README.md says how to

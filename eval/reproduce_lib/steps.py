@@ -43,7 +43,10 @@ class Step:
     the ledger). `keep`: paths under the step folder the ledger commits; `provides`: paths its dependents
     read, whose absence makes a finished step run again when a dependent still has to run. `resumable`: the
     command continues what an interrupted run of the same command left in its folder (a SAC run with
-    `--resume=true`), so that folder is kept instead of emptied."""
+    `--resume=true`), so that folder is kept instead of emptied. `continue_cmd(folder)`: for a resumable step
+    whose own command cannot continue a run (lerobot-train resumes from the run's saved config, not from
+    its first flags), the command that continues the interrupted run in `folder`, or None when that run
+    saved nothing to continue from (the step then starts again in an emptied folder)."""
 
     name: str
     cmd: list[str]
@@ -57,6 +60,7 @@ class Step:
     provides: tuple[str, ...] = ()
     summarize: Callable[[Path], None] | None = None
     resumable: bool = False
+    continue_cmd: Callable[[Path], list[str] | None] | None = None
 
 
 def step_dir(work: Path, name: str) -> Path:
@@ -89,6 +93,19 @@ def _interrupted_run_of(step: Step, work: Path) -> bool:
         and cmd_file.is_file()
         and cmd_file.read_text() == shlex.join(step.cmd) + "\n"
     )
+
+
+def _start_folder(step: Step, work: Path, log: Callable[[str], None]) -> tuple[Path, list[str]]:
+    """The folder a step runs in and the command that runs there: its interrupted run's, continued, or an
+    emptied one and the step's own command."""
+    if _interrupted_run_of(step, work):
+        folder = step_dir(work, step.name)
+        cmd = step.cmd if step.continue_cmd is None else step.continue_cmd(folder)
+        if cmd is not None:
+            log(f"[resume] {step.name}: continuing the interrupted run in {folder}")
+            return folder, cmd
+        log(f"[restart] {step.name}: its interrupted run saved nothing to continue from")
+    return _fresh_folder(work, step.name), step.cmd
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -280,15 +297,11 @@ def run_steps(
                     log(f"[rebuild] {s.name}: a step to run reads outputs of it the ledger does not keep")
                 elif read_done(work, s.name) is not None or (ledger and ledger.entry(s.name)):
                     log(f"[stale] {s.name}: its command or an input changed since it finished; redoing it")
-                if _interrupted_run_of(s, work):
-                    folder = step_dir(work, s.name)
-                    log(f"[resume] {s.name}: continuing the interrupted run in {folder}")
-                else:
-                    folder = _fresh_folder(work, s.name)
+                folder, cmd = _start_folder(s, work, log)
                 (folder / "cmd.txt").write_text(shlex.join(s.cmd) + "\n")
                 if s.prepare is not None:
                     s.prepare(folder)
-                handle = executor.start(s.cmd, s.env, cwd, folder / "log.txt", need, s.gpus)
+                handle = executor.start(cmd, s.env, cwd, folder / "log.txt", need, s.gpus)
                 running[s.name] = (handle, time.monotonic(), s)
                 pending.remove(s)
                 free -= need
