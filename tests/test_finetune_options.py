@@ -241,6 +241,33 @@ def test_critic_lr_is_the_step_of_the_critic_optimizer(pretrained, tmp_path):
         assert moves.max().item() <= critic_lr * (1 + 1e-5)
 
 
+def test_adam_eps_is_the_epsilon_of_the_planner_step(pretrained, tmp_path):
+    """A fresh Adam's first step moves each planner weight by lr * |g| / (|g| + adam_eps) for its (clipped)
+    gradient g: about lr everywhere at a small eps, scaled down where |g| is small at a large one; the
+    critic keeps its own epsilon."""
+    for eps in (1e-5, 1e-2):
+        with finetuner(
+            pretrained, tmp_path / f"eps{eps}", reg="none", adam_eps=eps, precision="fp32"
+        ) as trainer:
+            assert [g["eps"] for g in trainer.learner.optimizers["planner"].param_groups] == [eps]
+            assert [g["eps"] for g in trainer.learner.optimizers["critic"].param_groups] == [1e-5]
+            rollout(trainer)
+            params = trainer.learner.planner_params
+            before = [p.detach().clone() for p in params]
+            ppo_loss, _ = _env0_losses(trainer)
+            assert apply_gradients(trainer.learner, ppo_loss, None, trainer.ft.max_grad_norm) is not None
+            grads = torch.cat([p.grad.abs().flatten() for p in params])
+            moves = torch.cat([(p - b).abs().flatten() for p, b in zip(params, before)])
+            sizes = torch.cat([b.abs().flatten() for b in before])
+        lr = trainer.ft.lr
+        expected = lr * grads / (grads + eps)
+        # the move is read back as a float32 difference: within two ulps of the weight it was added to
+        tolerance = 1e-4 * expected + 2 * torch.finfo(torch.float32).eps * sizes.clamp(min=1e-3)
+        assert ((moves - expected).abs() <= tolerance).all()
+        median_move = moves[grads > 0].median().item()
+        assert (median_move > 0.5 * lr) if eps == 1e-5 else (median_move < 0.1 * lr)
+
+
 def test_critic_hidden_dim_is_the_width_of_the_critic(pretrained, tmp_path):
     """Three hidden layers of critic_hidden_dim units over the flattened state window, then one value."""
     for hidden in (8, 24):

@@ -142,6 +142,11 @@ class FinetuneConfig:
     minibatch_size: int = 1250
     # Adam learning rate of the planner.
     lr: float = 1e-4
+    # Epsilon of the planner's Adam (its step is lr * m / (sqrt(v) + eps)). At a small eps the first steps of
+    # a fresh optimizer move every weight by about lr, whatever the size of its gradient (sign descent); a
+    # larger eps scales the steps of weights with small gradients down, toward plain gradient steps
+    # (eval/results/diffusion_reach/DIAGNOSIS.md, "The UNet, not the adapter, and Adam's epsilon").
+    adam_eps: float = 1e-5
     # Gradient-norm clip, applied to the planner and to the critic apart (a large critic gradient must not
     # shrink the planner's step).
     max_grad_norm: float = 1.0
@@ -272,6 +277,8 @@ class FinetuneConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"--finetune.{name} must be >= 1, got {value}.")
+        if self.adam_eps <= 0:
+            raise ValueError(f"--finetune.adam_eps must be > 0, got {self.adam_eps}.")
         for name in ("noise_clip", "target_kl"):
             value = getattr(self, name)
             if value is not None and value <= 0:

@@ -191,7 +191,7 @@ def _learner(
     fine-tuned denoising step."""
     ft, device = cfg.finetune, procs.device
     planner_params = list(parts.denoiser.parameters())
-    optimizers = {"planner": torch.optim.Adam(planner_params, lr=ft.lr, eps=1e-5)}
+    optimizers = {"planner": torch.optim.Adam(planner_params, lr=ft.lr, eps=ft.adam_eps)}
     critic, critic_params = None, []
     if ft.uses_critic:
         if not parts.critic_keys:
