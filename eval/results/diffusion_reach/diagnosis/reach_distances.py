@@ -10,18 +10,10 @@ import sys
 import numpy as np
 import torch
 from lerobot.envs.utils import preprocess_observation
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-from lerobot.policies.factory import make_pre_post_processors
-
-from lerobot_sodp.envs.metaworld_config import MetaworldStateEnvConfig
+from reach_rollout import load
 
 path, n = sys.argv[1], int(sys.argv[2])
-policy = DiffusionPolicy.from_pretrained(path)
-policy.config.num_inference_steps = 5
-policy.diffusion.num_inference_steps = 5
-pre, post = make_pre_post_processors(policy.config, pretrained_path=path)
-cfg = MetaworldStateEnvConfig(task="reach-v3", split_state=True)
-env = cfg.make_single_env("reach-v3", terminate_on_success=False)
+policy, pre, post, env = load(path)
 rows = []
 for ep in range(n):
     obs, _ = env.reset(seed=100000 + ep)
