@@ -285,6 +285,7 @@ def test_bad_compute_options_are_refused_with_the_flag_named(pretrained, tmp_pat
         ({"ddim_steps": 0}, "--finetune.ddim_steps must be >= 1"),
         ({"noise_clip": 0.0}, "--finetune.noise_clip must be > 0"),
         ({"target_kl": -1.0}, "--finetune.target_kl must be > 0"),
+        ({"adam_eps": 0.0}, "--finetune.adam_eps must be > 0"),
     ):
         with pytest.raises(ValueError, match=match):
             FinetuneConfig(**bad)
