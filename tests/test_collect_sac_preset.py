@@ -63,6 +63,29 @@ def test_a_resumable_step_keeps_its_interrupted_folder(tmp_path):
         assert run_steps([step(name, resumable)], work, 1, poll_s=0.02, log=lambda _: None) == {name: second}
 
 
+def test_a_continued_step_is_timed_over_all_its_invocations(tmp_path):
+    """A resumable step that fails after 0.6 s and then finishes in 0.2 s in a rerun records both runs' wall
+    time and the two invocations; a step done in one run names no invocation count."""
+    work = tmp_path / "work"
+    part = step_dir(work, "timed") / "partial"
+    code = (
+        f"import pathlib, sys, time; p = pathlib.Path({str(part)!r}); done = p.exists(); "
+        "time.sleep(0.2 if done else 0.6); p.write_text('x'); sys.exit(0 if done else 1)"
+    )
+    timed = Step("timed", [sys.executable, "-c", code], resumable=True)
+    assert run_steps([timed], work, 1, poll_s=0.02, log=lambda _: None) == {"timed": "failed"}
+    elapsed = json.loads((step_dir(work, "timed") / "elapsed.json").read_text())
+    assert elapsed["invocations"] == 1 and elapsed["wall_s"] >= 0.6, elapsed
+    assert run_steps([timed], work, 1, poll_s=0.02, log=lambda _: None) == {"timed": "done"}
+    done = json.loads((step_dir(work, "timed") / "done.json").read_text())
+    assert done["invocations"] == 2 and done["wall_s"] >= 0.8, done
+
+    once = Step("once", [sys.executable, "-c", "import time; time.sleep(0.2)"], resumable=True)
+    assert run_steps([once], work, 1, poll_s=0.02, log=lambda _: None) == {"once": "done"}
+    done = json.loads((step_dir(work, "once") / "done.json").read_text())
+    assert "invocations" not in done and 0.2 <= done["wall_s"] < 0.8, done
+
+
 def test_cpu_mt10_paper_dry_run(tmp_path, capsys):
     from eval import reproduce as rp
 

@@ -143,11 +143,15 @@ def commit_path(target: Path, message: str, log: Callable[[str], None] = print) 
     log(f"[ledger] git commit of {rel} gave up: the index stayed locked")
 
 
-def done_record(name: str, cmd: list[str], digest: str, wall_s: float) -> dict:
-    return {
+def done_record(name: str, cmd: list[str], digest: str, wall_s: float, invocations: int = 1) -> dict:
+    """A finished step's record; `wall_s` sums a continued run's invocations (counted when more than one)."""
+    record = {
         "name": name,
         "cmd": cmd,
         "hash": digest,
         "wall_s": round(wall_s, 2),
         "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
+    if invocations > 1:
+        record["invocations"] = invocations
+    return record

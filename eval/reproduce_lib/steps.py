@@ -1,7 +1,8 @@
 """Cached, dependency-ordered subprocess steps with a small core budget.
 
 Each step owns one folder `<work>/steps/<name>/` holding `cmd.txt`, `log.txt`, the command's outputs (under
-`out/` by convention) and, written last, `done.json` with its command, config hash and wall time. A step is
+`out/` by convention) and, written last, `done.json` with its command, config hash and wall time (over every
+invocation a resumable step took). A step is
 finished when its work folder or the committed ledger (`ledger.py`) holds a `done.json` with the step's
 current config hash (its command and its dependencies' hashes): an edited preset makes that step and
 everything downstream of it stale. A finished step is skipped (restored from the ledger into the work folder
@@ -31,6 +32,9 @@ from eval.reproduce_lib.ledger import Ledger, config_hash, done_record
 from eval.runs import REPO_ROOT
 
 DONE = "done.json"
+# A running step's wall time so far, rewritten at every poll, so that a run a session's end stops and a later
+# invocation continues is timed over all its invocations (less the last poll interval of each stopped one).
+ELAPSED = "elapsed.json"
 # Written into a rebuilt step's work folder when its rerun did not reproduce the ledger's kept outputs.
 REBUILT_DIFFERS = "rebuilt_differs.json"
 VOLATILE_SUFFIXES = ("_per_s",)
@@ -106,6 +110,15 @@ def _start_folder(step: Step, work: Path, log: Callable[[str], None]) -> tuple[P
             return folder, cmd
         log(f"[restart] {step.name}: its interrupted run saved nothing to continue from")
     return _fresh_folder(work, step.name), step.cmd
+
+
+def _elapsed_before(folder: Path) -> tuple[float, int]:
+    """Wall seconds and invocations of the earlier, stopped runs a continued step goes on from."""
+    try:
+        record = json.loads((folder / ELAPSED).read_text())
+        return float(record["wall_s"]), int(record["invocations"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0.0, 0
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -298,25 +311,27 @@ def run_steps(
                 elif read_done(work, s.name) is not None or (ledger and ledger.entry(s.name)):
                     log(f"[stale] {s.name}: its command or an input changed since it finished; redoing it")
                 folder, cmd = _start_folder(s, work, log)
+                before = _elapsed_before(folder)
                 (folder / "cmd.txt").write_text(shlex.join(s.cmd) + "\n")
                 if s.prepare is not None:
                     s.prepare(folder)
                 handle = executor.start(cmd, s.env, cwd, folder / "log.txt", need, s.gpus)
-                running[s.name] = (handle, time.monotonic(), s)
+                running[s.name] = (handle, time.monotonic(), s, before)
                 pending.remove(s)
                 free -= need
                 log(f"[start] {s.name} (cores {need}; {len(pending)} waiting)")
             finished = False
-            for name, (handle, t0, s) in list(running.items()):
+            for name, (handle, t0, s, (wall_before, runs_before)) in list(running.items()):
                 code = executor.poll(handle)
+                folder = step_dir(work, name)
+                wall = wall_before + time.monotonic() - t0
+                _write_json(folder / ELAPSED, {"wall_s": round(wall, 2), "invocations": runs_before + 1})
                 if code is None:
                     continue
                 finished = True
                 del running[name]
-                wall = time.monotonic() - t0
-                folder = step_dir(work, name)
                 if code == 0:
-                    done = done_record(name, s.cmd, hashes[name], wall)
+                    done = done_record(name, s.cmd, hashes[name], wall, invocations=runs_before + 1)
                     # a rebuilt step keeps its ledger entry: it ran again only for its outputs
                     _seal(s, folder, done, None if name in rebuild else ledger)
                     if name in rebuild:
