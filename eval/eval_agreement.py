@@ -2,14 +2,15 @@
 
     .venv/bin/python -m eval.eval_agreement --work=eval/results/cpu-small/work
     .venv/bin/python -m eval.eval_agreement --work=eval/results/cpu-small   # the committed ledger
+    .venv/bin/python -m eval.eval_agreement --work=eval/results/diffusion_reach_full   # a sweep's ledger
 
-For every finished fine-tune step of a reproduction's work folder (`python -m eval.reproduce`), or of its
-committed ledger (which keeps the same metrics.csv and lerobot-eval's summary), that has a finished
-lerobot-eval of its checkpoint: the last in-loop evaluation (metrics.csv's `eval_success_rate` over
-`eval_episodes`) against lerobot-eval's `pc_success`, their difference, and whether it is within 2 standard
-errors of a difference of two binomial rates (sqrt(p(1-p)/n_a + p(1-p)/n_b) at their pooled p). The two use
-different episode seeds, so agreement means "the same policy quality within sampling noise", not equal
-numbers.
+For every finished fine-tune step of a reproduction's or a sweep's work folder (`python -m eval.reproduce`,
+`python -m eval.finetune_sweep`), or of its committed ledger (which keeps the same metrics.csv and
+lerobot-eval's summary), that has a finished lerobot-eval of its checkpoint: the last in-loop evaluation
+(metrics.csv's `eval_success_rate` over `eval_episodes`) against lerobot-eval's `pc_success`, their
+difference, and whether it is within 2 standard errors of a difference of two binomial rates
+(sqrt(p(1-p)/n_a + p(1-p)/n_b) at their pooled p). The two use different episode seeds, so agreement means
+"the same policy quality within sampling noise", not equal numbers.
 """
 
 from __future__ import annotations
@@ -33,7 +34,10 @@ def pairs(work: Path) -> list[dict]:
         evaluated = [r for r in read_metrics(metrics) if r.get("eval_success_rate") not in (None, "")]
         if not evaluated or not evaluated[-1].get("eval_episodes"):
             continue
-        for ev in sorted((work / "steps").glob(f"eval_{run.name}__*")):
+        # a reproduction names an evaluation eval_<run>__<task>, a sweep (eval/finetune_sweep.py) eval_<run>
+        sweep_eval = work / "steps" / f"eval_{run.name}"
+        scored = [sweep_eval] if sweep_eval.is_dir() else []
+        for ev in [*scored, *sorted((work / "steps").glob(f"eval_{run.name}__*"))]:
             info = eval_info_path(ev)
             if not (ev / "done.json").exists() or info is None:
                 continue

@@ -38,9 +38,15 @@ def test_pairs_read_the_ledger_and_the_work_folder_alike(tmp_path, capsys):
     _lerobot_eval(steps, "eval_ft_drawer_bc_seed0__all", "eval_summary.json", two)
     # no lerobot-eval of its checkpoint: left out
     _fine_tune(steps, "ft_push_bc_seed0", 0.0, 50)
+    # a sweep's run (eval/finetune_sweep.py), its evaluation named eval_<run>; the arm "bc" is not "bc_eps"
+    _fine_tune(steps, "ft_bc_eps_door_seed0", 0.5, 50)
+    _lerobot_eval(steps, "eval_ft_bc_eps_door_seed0", "eval_summary.json", {"door": (70.0, 50)})
+    _fine_tune(steps, "ft_bc_door_seed0", 0.2, 50)
 
     found = {p["run"]: p for p in pairs(tmp_path)}
-    assert sorted(found) == ["ft_drawer_bc_seed0", "ft_reach_bc_seed0"]
+    assert sorted(found) == ["ft_bc_eps_door_seed0", "ft_drawer_bc_seed0", "ft_reach_bc_seed0"]
+    door = found["ft_bc_eps_door_seed0"]
+    assert (door["in_loop"], door["lerobot_eval"]) == (50, 70)
     reach = found["ft_reach_bc_seed0"]
     got = (reach["in_loop"], reach["in_loop_n"], reach["lerobot_eval"], reach["lerobot_eval_n"])
     assert got == (40, 50, 30, 50)
@@ -48,9 +54,9 @@ def test_pairs_read_the_ledger_and_the_work_folder_alike(tmp_path, capsys):
 
     assert main(["--work", str(tmp_path)]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    # +10 on reach, -6 on drawer
-    assert last.startswith("2 checkpoints: mean difference +2.0 points, mean |difference| 8.0;")
-    assert last.endswith("within 2 standard errors: 2 of 2")
+    # +10 on reach, -6 on drawer, -20 on door (2 SE of 50 episodes each at 60%: 19.6 points)
+    assert last.startswith("3 checkpoints: mean difference -5.3 points, mean |difference| 12.0;")
+    assert last.endswith("within 2 standard errors: 2 of 3")
 
 
 def test_a_folder_without_pairs_says_so(tmp_path, capsys):
