@@ -2,15 +2,14 @@
 
 Each step owns one folder `<work>/steps/<name>/` holding `cmd.txt`, `log.txt`, the command's outputs (under
 `out/` by convention) and, written last, `done.json` with its command, config hash and wall time (over every
-invocation a resumable step took). A step is
-finished when its work folder or the committed ledger (`ledger.py`) holds a `done.json` with the step's
-current config hash (its command and its dependencies' hashes): an edited preset makes that step and
-everything downstream of it stale. A finished step is skipped (restored from the ledger into the work folder
-when only the ledger has it); a folder without `done.json` is a crashed or interrupted attempt and is removed
-before the step runs again, so every CLI sees a fresh output folder (lerobot-train and the fine-tuner refuse
-existing ones). A finished step whose outputs a pending dependent reads (`provides`) are gone (a fresh clone
-has only the ledger) runs again first. Commands run through an executor (`executors.py`): local
-subprocesses or Ray tasks.
+invocation a resumable step took). A step is finished when its work folder or the committed ledger
+(`ledger.py`) holds a `done.json` with the step's current config hash (its command and its dependencies'
+hashes): an edited preset makes that step and everything downstream of it stale. A finished step is skipped
+(restored from the ledger into the work folder when only the ledger has it); a folder without `done.json` is a
+crashed or interrupted attempt and is removed before the step runs again, so every CLI sees a fresh output
+folder (lerobot-train and the fine-tuner refuse existing ones); a resumable step's is continued instead. A
+finished step whose outputs a pending dependent reads (`provides`) are gone (a fresh clone has only the
+ledger) runs again first. Commands run through an executor (`executors.py`): local subprocesses or Ray tasks.
 """
 
 from __future__ import annotations
