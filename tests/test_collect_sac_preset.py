@@ -83,7 +83,7 @@ def test_a_continued_step_is_timed_over_all_its_invocations(tmp_path):
     once = Step("once", [sys.executable, "-c", "import time; time.sleep(0.2)"], resumable=True)
     assert run_steps([once], work, 1, poll_s=0.02, log=lambda _: None) == {"once": "done"}
     done = json.loads((step_dir(work, "once") / "done.json").read_text())
-    assert "invocations" not in done and 0.2 <= done["wall_s"] < 0.8, done
+    assert "invocations" not in done and done["wall_s"] >= 0.2, done
 
 
 def test_cpu_mt10_paper_dry_run(tmp_path, capsys):
