@@ -31,8 +31,9 @@ from eval.reproduce_lib.ledger import Ledger, config_hash, done_record
 from eval.runs import REPO_ROOT
 
 DONE = "done.json"
-# A running step's wall time so far, rewritten at every poll, so that a run a session's end stops and a later
-# invocation continues is timed over all its invocations (less the last poll interval of each stopped one).
+# A running resumable step's wall time so far, rewritten at every poll, so that a run a session's end stops
+# and a later invocation continues is timed over all its invocations (less the last poll interval of each
+# stopped one).
 ELAPSED = "elapsed.json"
 # Written into a rebuilt step's work folder when its rerun did not reproduce the ledger's kept outputs.
 REBUILT_DIFFERS = "rebuilt_differs.json"
@@ -324,7 +325,8 @@ def run_steps(
                 code = executor.poll(handle)
                 folder = step_dir(work, name)
                 wall = wall_before + time.monotonic() - t0
-                _write_json(folder / ELAPSED, {"wall_s": round(wall, 2), "invocations": runs_before + 1})
+                if s.resumable:  # only a resumable step's folder outlives its run to be continued
+                    _write_json(folder / ELAPSED, {"wall_s": round(wall, 2), "invocations": runs_before + 1})
                 if code is None:
                     continue
                 finished = True
